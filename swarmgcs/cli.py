@@ -1,0 +1,72 @@
+"""The ``swarmgcs`` command: one sub-command per module.
+
+Each sub-command lives in its own module, which exposes
+``add_arguments(parser)`` and ``run(args) -> int`` (the exit code). This file only
+wires them up, so adding a command never touches the others. ``swarmgcs sitl``
+runs the bundled simulator (``python -m sitl``) in its own process, because the
+ground station never imports the simulator: they share nothing but the wire.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import subprocess
+import sys
+
+# name -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("swarmgcs.demo", "fly the bundled SITL's physics through the paper's climb and step"),
+    "status": ("swarmgcs.link.status", "connect to vehicles and print a table of what was found"),
+}
+
+
+def _run_sitl(argv: list[str]) -> int:
+    """``swarmgcs sitl ARGS`` is ``python -m sitl ARGS`` in a child process."""
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", *argv])
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.wait()
+        return 130
+
+
+def _load(module_name: str):
+    """Import a command's module, or None while that command is not built yet."""
+    try:
+        return importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and module_name.startswith(exc.name):
+            return None
+        raise
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["sitl"]:
+        return _run_sitl(argv[1:])
+    parser = argparse.ArgumentParser(
+        prog="swarmgcs", description="Fly swarms of MAVLink quadrotors into formations."
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.add_parser("sitl", help="run the bundled simulator (see `swarmgcs sitl --help`)")
+    modules = {}
+    for name, (module_name, help_text) in COMMANDS.items():
+        module = _load(module_name)
+        if module is None:
+            continue
+        module.add_arguments(sub.add_parser(name, help=help_text, description=help_text))
+        modules[name] = module
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(modules[args.command].run(args))
+    except KeyboardInterrupt:
+        print("swarmgcs: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
