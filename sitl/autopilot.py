@@ -195,7 +195,7 @@ def wrench_to_rotor_speed(thrust: np.ndarray, torque: np.ndarray, frame: Airfram
 def measured_acceleration(
     state: np.ndarray, rotor_speed: np.ndarray, frame: Airframe
 ) -> np.ndarray:
-    """(N, 3) m/s^2, ENU: what the IMU and the rotor speeds tell the cascade (no wind model)."""
+    """(N, 3) m/s^2, ENU: the acceleration that thrust and attitude alone would give."""
     wrench = dynamics.rotor_wrench(rotor_speed, frame)
     a = wrench[:, :1] * dynamics.thrust_axis(state[:, dynamics.Q]) / frame.body.mass_kg
     a[:, 2] -= GRAVITY_M_S2
@@ -220,12 +220,23 @@ def attitude_to_rotor_speed(
 
 
 def run_cascade(
-    state: np.ndarray, rotor_speed: np.ndarray, sp: Setpoints, frame: Airframe
+    state: np.ndarray,
+    rotor_speed: np.ndarray,
+    sp: Setpoints,
+    frame: Airframe,
+    acceleration_enu: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The whole cascade: (N, 13) state, (N, n) rotor speeds, setpoints -> (N, n) rotor command."""
+    """The whole cascade: (N, 13) state, (N, n) rotor speeds, setpoints -> (N, n) rotor command.
+
+    ``acceleration_enu`` (N, 3) m/s^2 is what the IMU measures (the World passes
+    the kinematic acceleration of the last step, wind included); without it the
+    cascade infers it from thrust and attitude.
+    """
     euler = dynamics.euler_zyx(state[:, dynamics.Q])
     rate = dynamics.euler_rates(euler, state[:, dynamics.W])
-    accel = measured_acceleration(state, rotor_speed, frame)
+    accel = acceleration_enu
+    if accel is None:
+        accel = measured_acceleration(state, rotor_speed, frame)
     a_d, da_d = position_to_acceleration(
         state[:, dynamics.P], state[:, dynamics.V], accel, sp, frame
     )

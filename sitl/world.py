@@ -74,6 +74,8 @@ class World:
         self.on_ground = ~airborne
         """(N,) bool: physically resting on the ground (truth, not an estimate)."""
         self.landed_timer_s = np.where(airborne, 0.0, LAND_DETECT_S)
+        self.acceleration_enu = np.zeros((self.n, 3))
+        """(N, 3) m/s^2, ENU: kinematic acceleration over the last step (what the IMU gives)."""
         self.time_s = 0.0
         """s: simulated time since the world began."""
         self.steps = 0
@@ -118,13 +120,17 @@ class World:
         """Advance the world by ``steps`` physics steps of :attr:`dt` seconds."""
         frame = self.frame
         for _ in range(steps):
-            command = autopilot.run_cascade(self.state, self.rotor_speed, self.setpoints, frame)
+            command = autopilot.run_cascade(
+                self.state, self.rotor_speed, self.setpoints, frame, self.acceleration_enu
+            )
             command[self.motors == Motors.IDLE] = self._idle_speed
             command[self.motors == Motors.OFF] = 0.0
             force = self.wind.force(self.velocity_enu, self.dt) if self.wind else None
+            velocity_before = self.state[:, dynamics.V]
             self.state, self.rotor_speed, self.on_ground = dynamics.step(
                 self.state, self.rotor_speed, command, frame, self.dt, force
             )
+            self.acceleration_enu = (self.state[:, dynamics.V] - velocity_before) / self.dt
             self.rotor_command = command
             self._detect_landing(command)
             self.steps += 1

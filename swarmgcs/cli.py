@@ -16,7 +16,6 @@ import sys
 
 # name -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "demo": ("swarmgcs.demo", "fly the bundled SITL's physics through the paper's climb and step"),
     "status": ("swarmgcs.link.status", "connect to vehicles and print a table of what was found"),
 }
 
