@@ -56,6 +56,7 @@ class FlightLog:
         origin: tuple[float, float, float],
         mission_name: str,
         stage_names: list[str],
+        stage_kinds: list[str] | None = None,
         clock=time.time,
     ) -> None:
         self.directory = Path(directory)
@@ -67,6 +68,7 @@ class FlightLog:
             "vehicle_ids": list(vehicle_ids),
             "origin": list(origin),
             "stages": list(stage_names),
+            "stage_kinds": list(stage_kinds or [""] * len(stage_names)),
             "scalars": list(SCALARS),
             "per_vehicle": [[name, width] for name, width in PER_VEHICLE],
             "row_floats": _row_size(self.n),
