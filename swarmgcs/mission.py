@@ -1,0 +1,376 @@
+"""Mission files: the schema (frozen dataclasses), loading, and the checks before flight.
+
+A mission is a TOML file (docs/missions.md; missions/square_triangle.toml is the
+commented example):
+
+    [swarm]     which vehicles (connection strings; none: the embedded SITL), GCS id, origin
+    [sitl]      the embedded simulator used when no vehicles are named
+    [control]   the formation law's period, gains, limits, assignment cost, topology
+    [[stage]]   in order: takeoff, formation (any number), land or rtl
+    [safety]    abort separation, geofence, what to do when a vehicle is lost or a stage times out
+
+Unknown keys and wrong types are refused with the file, the line and the key.
+:func:`check_feasible` refuses, before anything arms, a mission that cannot work.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarmgcs import formations
+from swarmgcs.config import ConfigError, Document, build
+from swarmgcs.control import LawError, LawParams
+
+
+class MissionError(ConfigError):
+    """The mission file is malformed, or the mission cannot be flown as written."""
+
+
+@dataclass(frozen=True)
+class Swarm:
+    vehicles: tuple[str, ...] = ()
+    """Connection strings (``udpout:127.0.0.1:14541-14560``, ``tcp:HOST:PORT``, ...);
+    empty: start the embedded SITL of [sitl]."""
+    gcs_system_id: int = field(default=255, metadata={"min": 1, "max": 255})
+    """The ground station's MAVLink system id (ArduPilot's SYSID_MYGCS defaults to 255)."""
+    origin: tuple[float, float, float] | None = None
+    """(lat deg, lon deg, alt m AMSL) of the local ENU origin; default: the SITL home,
+    or the first vehicle's home position."""
+
+
+@dataclass(frozen=True)
+class Sitl:
+    count: int = field(default=20, metadata={"min": 1, "max": 250})
+    """Number of simulated vehicles (system ids 1..count)."""
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    """(lat deg, lon deg, alt m AMSL) of the simulated home."""
+    layout: str = field(default="random", metadata={"choices": ("random", "grid")})
+    """How the vehicles stand on the ground before take-off."""
+    spread: float = field(default=40.0, metadata={"positive": True})
+    """m: the side of the square they stand in."""
+    min_separation: float = field(default=3.0, metadata={"min": 0.0})
+    """m: no two vehicles start closer than this."""
+    seed: int = 1
+    """Random seed of the layout, the GPS noise and everything else random in the SITL."""
+    speedup: float = field(default=1.0, metadata={"positive": True})
+    """Simulated time runs this many times faster than the wall clock."""
+    airframe: str = "f450"
+    """Airframe name (sitl/airframes) or path to an airframe TOML file."""
+    base_port: int = field(default=14541, metadata={"min": 1024, "max": 65000})
+    """UDP port of vehicle 1; vehicle i listens on base_port + i - 1."""
+
+
+@dataclass(frozen=True)
+class Control:
+    """The formation law. Unset keys take the law's defaults (swarmgcs.control.LawParams)."""
+
+    T: float = field(default=0.1, metadata={"positive": True, "max": 1.0})
+    """s: sampling period of the law and the setpoint stream."""
+    law: str = field(default="normalised", metadata={"choices": ("normalised", "paper")})
+    """``normalised`` (the well-posed default) or ``paper`` (eq. 15 with raw sums)."""
+    cost: str = field(default="squared", metadata={"choices": ("squared", "distance")})
+    """Assignment cost: sum of squared distances (default) or of distances (eq. 1)."""
+    topology: str = field(default="complete", metadata={"choices": ("complete", "knn", "radius")})
+    """Consensus graph."""
+    k_f: float | None = None
+    """1/s: consensus gain (normalised law)."""
+    k_g: float | None = None
+    """1/s: anchor gain toward the assigned goal."""
+    k_v: float | None = None
+    """Velocity-consensus gain (normalised law)."""
+    k_p: float | None = None
+    """1/s: consensus gain of the paper's law."""
+    k_d: float | None = None
+    """Velocity gain of the paper's law."""
+    v_max: float | None = None
+    """m/s: common speed limit."""
+    alpha: float | None = None
+    """m/s: repulsion gain."""
+    beta: float | None = None
+    """1/m: repulsion exponent scale."""
+    r_s: float | None = None
+    """m: repulsion radius (each vehicle's safety radius is r_s / 2)."""
+    k_neighbours: int | None = None
+    """knn topology: neighbours per vehicle."""
+    neighbour_radius: float | None = None
+    """m, radius topology: consensus range."""
+
+    def law_params(self) -> LawParams:
+        given = {
+            name: getattr(self, name)
+            for name in ("k_f", "k_g", "k_v", "k_p", "k_d", "v_max", "alpha", "beta", "r_s")
+            if getattr(self, name) is not None
+        }
+        if self.k_neighbours is not None:
+            given["k_neighbours"] = self.k_neighbours
+        if self.neighbour_radius is not None:
+            given["neighbour_radius_m"] = self.neighbour_radius
+        return LawParams(law=self.law, T=self.T, topology=self.topology, **given)
+
+
+@dataclass(frozen=True)
+class Safety:
+    abort_separation: float = field(default=1.0, metadata={"min": 0.0})
+    """m: two vehicles closer than this abort the mission (hold, then land)."""
+    geofence_radius: float = field(default=300.0, metadata={"positive": True})
+    """m: horizontal distance from the origin no goal may exceed."""
+    geofence_max_altitude: float = field(default=120.0, metadata={"positive": True})
+    """m above the origin no goal may exceed."""
+    on_lost: str = field(default="continue", metadata={"choices": ("continue", "land", "rtl")})
+    """A vehicle lost in flight: ``continue`` re-assigns the others and flies on (the lost
+    vehicle's own failsafe acts), ``land`` or ``rtl`` ends the mission for all."""
+    on_timeout: str = field(default="land", metadata={"choices": ("land", "rtl", "continue")})
+    """A stage that does not complete in its timeout: land all, RTL all, or go on."""
+    end: str = field(default="land", metadata={"choices": ("land", "rtl")})
+    """How an aborted or interrupted mission brings the vehicles down."""
+
+
+@dataclass(frozen=True)
+class TakeoffStage:
+    kind: str
+    altitude: float = field(default=10.0, metadata={"positive": True})
+    """m above home."""
+    timeout: float = field(default=60.0, metadata={"positive": True})
+    """s: the stage fails if not every vehicle reaches its altitude in this time."""
+    name: str = "takeoff"
+
+
+@dataclass(frozen=True)
+class FormationStage:
+    kind: str
+    shape: str = field(default="square", metadata={"choices": formations.SHAPES})
+    spacing: float = field(default=5.0, metadata={"positive": True})
+    """m between neighbouring goals."""
+    heading: float = 0.0
+    """deg, compass: the direction the formation's front faces."""
+    centre: tuple[float, float] = (0.0, 0.0)
+    """(east, north) m from the origin."""
+    altitude: float = field(default=30.0, metadata={"min": 0.0})
+    """m above the origin."""
+    rows: int | None = None
+    """grid: rows."""
+    cols: int | None = None
+    """grid: vehicles per row."""
+    offsets: tuple[tuple[float, ...], ...] | None = None
+    """custom: (x, y[, z]) m in the formation frame."""
+    offsets_csv: str | None = None
+    """custom: a CSV file of offsets, relative to the mission file."""
+    tolerance: float = field(default=0.5, metadata={"positive": True})
+    """m: RMS formation error under which the formation counts as achieved."""
+    hold: float = field(default=3.0, metadata={"min": 0.0})
+    """s: how long the error must stay under the tolerance."""
+    timeout: float = field(default=90.0, metadata={"positive": True})
+    """s: the stage fails if the formation is not held by then."""
+    name: str = ""
+
+    def spec(self, base_dir: Path) -> formations.FormationSpec:
+        offsets = self.offsets
+        if self.offsets_csv is not None:
+            offsets = formations.read_offsets_csv(base_dir / self.offsets_csv)
+        return formations.FormationSpec(
+            shape=self.shape,
+            spacing_m=self.spacing,
+            heading_deg=self.heading,
+            centre=self.centre,
+            altitude_m=self.altitude,
+            rows=self.rows,
+            cols=self.cols,
+            offsets=offsets,
+        )
+
+
+@dataclass(frozen=True)
+class LandStage:
+    kind: str
+    timeout: float = field(default=120.0, metadata={"positive": True})
+    """s: the stage fails if not every vehicle has landed and disarmed by then."""
+    name: str = "land"
+
+
+STAGE_KINDS: dict[str, type] = {
+    "takeoff": TakeoffStage,
+    "formation": FormationStage,
+    "land": LandStage,
+    "rtl": LandStage,
+}
+Stage = TakeoffStage | FormationStage | LandStage
+
+
+@dataclass(frozen=True)
+class Mission:
+    path: Path
+    name: str
+    swarm: Swarm
+    sitl: Sitl
+    control: Control
+    stages: tuple[Stage, ...]
+    safety: Safety
+
+    @property
+    def law(self) -> LawParams:
+        return self.control.law_params()
+
+    @property
+    def uses_sitl(self) -> bool:
+        return not self.swarm.vehicles
+
+
+def load(path: str | Path) -> Mission:
+    """Read and validate a mission file; raises MissionError with file, line and key."""
+    path = Path(path)
+    doc = Document(path, error=MissionError)
+    data: dict[str, Any] = doc.data
+    known = {"name", "swarm", "sitl", "control", "stage", "safety"}
+    for key in data:
+        if key not in known:
+            raise doc.error(key, f"unknown key (known: {', '.join(sorted(known))})")
+    name = data.get("name", path.stem)
+    if not isinstance(name, str):
+        raise doc.error("name", "must be a string")
+    sections = {}
+    for key, cls in (("swarm", Swarm), ("sitl", Sitl), ("control", Control), ("safety", Safety)):
+        table = data.get(key, {})
+        if not isinstance(table, dict):
+            raise doc.error(key, "must be a table")
+        sections[key] = build(doc, cls, table, key)
+    stages = _stages(doc, data.get("stage"))
+    try:
+        sections["control"].law_params()
+    except LawError as exc:
+        raise doc.error("control", str(exc)) from None
+    return Mission(path=path, name=name, stages=stages, **sections)
+
+
+def _stages(doc: Document, raw: Any) -> tuple[Stage, ...]:
+    if raw is None:
+        raise doc.error("stage", "a mission needs [[stage]] tables (takeoff, formation, land)")
+    if not isinstance(raw, list):
+        raise doc.error("stage", "must be written as [[stage]] tables")
+    out: list[Stage] = []
+    for i, table in enumerate(raw):
+        where = f"stage[{i}]"
+        kind = table.get("kind")
+        if kind not in STAGE_KINDS:
+            listed = ", ".join(f"'{k}'" for k in STAGE_KINDS)
+            raise doc.error(f"{where}.kind", f"must be one of {listed}, not {kind!r}")
+        stage = build(doc, STAGE_KINDS[kind], table, where)
+        if isinstance(stage, FormationStage) and not stage.name:
+            stage = _renamed(stage, f"{stage.shape}")
+        if isinstance(stage, LandStage) and kind == "rtl" and stage.name == "land":
+            stage = _renamed(stage, "rtl")
+        out.append(stage)
+    kinds = [s.kind for s in out]
+    if kinds[0] != "takeoff":
+        raise doc.error("stage[0].kind", "the first stage must be 'takeoff'")
+    if kinds[-1] not in ("land", "rtl"):
+        raise doc.error(f"stage[{len(out) - 1}].kind", "the last stage must be 'land' or 'rtl'")
+    for i, kind in enumerate(kinds[1:-1], start=1):
+        if kind != "formation":
+            raise doc.error(
+                f"stage[{i}].kind", "stages between takeoff and land must be 'formation'"
+            )
+    return tuple(out)
+
+
+def _renamed(stage: Any, name: str) -> Any:
+    from dataclasses import replace
+
+    return replace(stage, name=name)
+
+
+def check_feasible(mission: Mission, n_vehicles: int) -> list[str]:
+    """Refuse a mission that cannot work, before anything arms; return warnings.
+
+    Raises MissionError naming the stage and key for: goals outside the geofence,
+    goals closer than r_s (twice each vehicle's safety radius), a take-off above
+    the fence, more goals than vehicles in a custom formation, and law settings that
+    the stability check rejects.
+    """
+    from swarmgcs import stability
+
+    law = mission.law
+    warnings: list[str] = []
+    fence = mission.safety
+    doc = Document(mission.path, error=MissionError)
+    for i, stage in enumerate(mission.stages):
+        where = f"stage[{i}]"
+        if isinstance(stage, TakeoffStage) and stage.altitude > fence.geofence_max_altitude:
+            raise doc.error(
+                f"{where}.altitude",
+                f"take-off altitude {stage.altitude:g} m is above the geofence's "
+                f"{fence.geofence_max_altitude:g} m",
+            )
+        if not isinstance(stage, FormationStage):
+            continue
+        try:
+            spec = stage.spec(mission.path.parent)
+            goals = formations.goals(spec, n_vehicles, safety_radius_m=law.r_s)
+        except (formations.FormationError, OSError) as exc:
+            key = "spacing" if "spacing" in str(exc) else "shape"
+            raise doc.error(f"{where}.{key}", str(exc)) from None
+        if goals.shape[0] < n_vehicles and stage.shape == "custom":
+            warnings.append(
+                f"{where} ({stage.name}): {goals.shape[0]} goals for {n_vehicles} vehicles: "
+                f"{n_vehicles - goals.shape[0]} vehicles will hold where they are"
+            )
+        radius = np.hypot(goals[:, 0], goals[:, 1]).max()
+        top = goals[:, 2].max()
+        if radius > fence.geofence_radius or top > fence.geofence_max_altitude:
+            raise doc.error(
+                f"{where}.centre",
+                f"formation '{stage.name}' puts a goal {radius:.0f} m from the origin and "
+                f"{top:.0f} m up, outside the geofence ({fence.geofence_radius:g} m, "
+                f"{fence.geofence_max_altitude:g} m)",
+            )
+    verdict = stability.check(law, n_vehicles)
+    if not verdict.ok:
+        raise doc.error("control", verdict.message)
+    if verdict.warning:
+        warnings.append(verdict.message)
+    return warnings
+
+
+def link_budget_bytes_per_s(n: int, period_s: float) -> tuple[float, float]:
+    """(up, down) bytes/s the mission needs on the radio: one setpoint per vehicle per
+    tick plus the GCS heartbeat up; GLOBAL_POSITION_INT at 1/T plus heartbeat and
+    SYS_STATUS at 1 Hz per vehicle down. Frame sizes are measured with pymavlink."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    mav.WIRE_PROTOCOL_VERSION = "2.0"
+    # representative values: MAVLink 2 trims trailing zero bytes, so zeros would undercount
+    lat, lon = 473977420, 85455940
+    setpoint = len(
+        mavlink.MAVLink_set_position_target_global_int_message(
+            12345, 1, 1, 6, 0x0DC0, lat, lon, 30.0, 1.5, -2.0, 0.1, 0, 0, 0, 0, 0
+        ).pack(mav)
+    )
+    heartbeat = len(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav))
+    position = len(
+        mavlink.MAVLink_global_position_int_message(
+            12345, lat, lon, 518000, 30000, 150, -200, 10, 9000
+        ).pack(mav)
+    )
+    status = len(
+        mavlink.MAVLink_sys_status_message(
+            0x3F, 0x3F, 0x3F, 250, 11800, 1200, 87, 0, 0, 0, 0, 0, 0
+        ).pack(mav)
+    )
+    up = n * setpoint / period_s + heartbeat
+    down = n * (position / period_s + heartbeat + status)
+    return up, down
+
+
+def describe_budget(n: int, period_s: float) -> str:
+    up, down = link_budget_bytes_per_s(n, period_s)
+    radio = 5760.0  # bytes/s a 57.6 kbaud telemetry radio carries
+    share = max(up, down) / radio
+    note = "" if share < 1 else f" (more than one 57.6 kbaud radio carries: x{share:.1f})"
+    return (
+        f"link budget: {n} vehicles at T = {period_s:g} s need {up / 1000:.1f} kB/s up, "
+        f"{down / 1000:.1f} kB/s down{note}"
+    )
