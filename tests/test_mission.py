@@ -109,3 +109,31 @@ def test_infeasible_mission_is_refused_before_flight(tmp_path, old, new, key, wo
     assert message.startswith(f"{path}:"), message
     assert f"key '{key}'" in message and words in message, message
     assert "\n" not in message
+
+
+@pytest.mark.parametrize("path", sorted(EXAMPLE.parent.glob("*.toml")), ids=lambda p: p.name)
+def test_every_example_mission_loads_and_is_feasible(path):
+    m = mission.load(path)
+    n = m.sitl.count if m.uses_sitl else 8
+    assert mission.check_feasible(m, n) == []
+
+
+def test_docs_name_every_mission_key():
+    """docs/missions.md stays true to the schema: every key of every table is in it."""
+    import dataclasses
+
+    from swarmgcs.config import toml_key
+
+    text = (EXAMPLE.parents[1] / "docs" / "missions.md").read_text()
+    classes = (
+        mission.Swarm,
+        mission.Sitl,
+        mission.Control,
+        mission.Safety,
+        mission.TakeoffStage,
+        mission.FormationStage,
+        mission.LandStage,
+    )
+    for cls in classes:
+        for f in dataclasses.fields(cls):
+            assert f"`{toml_key(f)}`" in text, f"{cls.__name__}.{toml_key(f)}"

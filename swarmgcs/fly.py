@@ -1,0 +1,263 @@
+"""``swarmgcs fly MISSION``: fly a mission, on the embedded SITL when no vehicles are named.
+
+Exit codes: 0 every stage completed and every vehicle landed; 1 the mission
+ended early or incomplete (the vehicles were brought down); 2 the mission or the
+command line is wrong (nothing armed); 130 interrupted by the operator (the
+vehicles were held, then landed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import datetime as dt
+import signal
+import socket
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+from swarmgcs import mission as mission_mod
+from swarmgcs.flightlog import FlightLog
+from swarmgcs.link.gcs import GroundStation
+from swarmgcs.link.urls import parse_urls
+from swarmgcs.runner import Command, Request, Runner
+
+PROG = "swarmgcs fly"
+SITL_START_TIMEOUT_S = 60.0
+
+
+class FlyError(Exception):
+    """A one-line, operator-facing reason the flight cannot start."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("mission", type=Path, help="mission file (TOML)")
+    parser.add_argument(
+        "--connect",
+        default=None,
+        metavar="URLS",
+        help="fly these vehicles instead of the mission's (comma-separated connection strings)",
+    )
+    parser.add_argument(
+        "--speedup",
+        type=float,
+        default=None,
+        help="run the embedded SITL and the runner's clock this many times faster (SITL only)",
+    )
+    parser.add_argument("--log-dir", type=Path, default=Path("flights"), help="where logs go")
+    parser.add_argument("--no-report", action="store_true", help="skip the figures at the end")
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return asyncio.run(_fly(args))
+    except (mission_mod.MissionError, FlyError, ValueError) as exc:
+        print(f"{PROG}: {exc}", file=sys.stderr)
+        return 2
+
+
+def _free_udp_block(start: int, count: int) -> int:
+    """The first base port >= start whose block of ``count`` UDP ports is free on 127.0.0.1."""
+    base = start
+    while base + count < 65000:
+        socks = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", port))
+            return base
+        except OSError:
+            base = port + 1
+        finally:
+            for s in socks:
+                s.close()
+    raise FlyError(f"no block of {count} free UDP ports on 127.0.0.1 above {start}")
+
+
+class EmbeddedSitl:
+    """The bundled simulator in a child process (``python -m sitl``)."""
+
+    def __init__(self, m: mission_mod.Mission, speedup: float) -> None:
+        s = m.sitl
+        self.count = s.count
+        self.base_port = _free_udp_block(s.base_port, s.count)
+        home = ",".join(f"{x:.7f}" if i < 2 else f"{x:.2f}" for i, x in enumerate(s.home))
+        self.argv = [
+            sys.executable,
+            "-m",
+            "sitl",
+            "--count",
+            str(s.count),
+            "--base-port",
+            str(self.base_port),
+            "--home",
+            home,
+            "--layout",
+            s.layout,
+            "--spread",
+            str(s.spread),
+            "--min-separation",
+            str(s.min_separation),
+            "--seed",
+            str(s.seed),
+            "--speedup",
+            str(speedup),
+            "--airframe",
+            s.airframe,
+        ]
+        self.proc: subprocess.Popen[str] | None = None
+        self.lines: list[str] = []
+
+    @property
+    def urls(self) -> str:
+        last = self.base_port + self.count - 1
+        return f"udpout:127.0.0.1:{self.base_port}-{last}"
+
+    def start(self, log_path: Path) -> None:
+        self.proc = subprocess.Popen(
+            self.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            start_new_session=True,  # the operator's Ctrl-C goes to us, not to the simulator
+        )
+        ready = threading.Event()
+        log = open(log_path, "w")  # noqa: SIM115 - closed by the reader thread
+
+        def read() -> None:
+            assert self.proc is not None and self.proc.stdout is not None
+            with log:
+                for line in self.proc.stdout:
+                    log.write(line)
+                    log.flush()
+                    self.lines.append(line.rstrip())
+                    if "ready" in line:
+                        ready.set()
+            ready.set()
+
+        threading.Thread(target=read, name="sitl-output", daemon=True).start()
+        if not ready.wait(SITL_START_TIMEOUT_S) or self.proc.poll() is not None:
+            tail = "; ".join(self.lines[-3:]) or "no output"
+            self.stop()
+            raise FlyError(f"the embedded SITL did not start: {tail}")
+
+    def stop(self) -> None:
+        if self.proc is None or self.proc.poll() is not None:
+            return
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+async def _fly(args: argparse.Namespace) -> int:
+    m = mission_mod.load(args.mission)
+    urls = args.connect or ",".join(m.swarm.vehicles)
+    speedup = args.speedup if args.speedup is not None else (1.0 if urls else m.sitl.speedup)
+    if urls and args.speedup not in (None, 1.0):
+        raise FlyError("--speedup runs the embedded SITL faster; real vehicles fly in real time")
+    if speedup <= 0:
+        raise FlyError(f"--speedup must be greater than 0, not {speedup:g}")
+    if urls:
+        parse_urls(urls)  # refuse a malformed connection string before anything starts
+    else:
+        for warning in mission_mod.check_feasible(m, m.sitl.count):
+            print(f"{PROG}: warning: {warning}", file=sys.stderr)
+    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    log_dir = args.log_dir / f"{stamp}-{m.name}"
+    log_dir.mkdir(parents=True, exist_ok=True)
+    sitl = None
+    if not urls:
+        sitl = EmbeddedSitl(m, speedup)
+        print(
+            f"{PROG}: starting the embedded SITL: {sitl.count} vehicles on UDP "
+            f"127.0.0.1:{sitl.base_port}-{sitl.base_port + sitl.count - 1}, x{speedup:g}"
+        )
+        sitl.start(log_dir / "sitl.log")
+        urls = sitl.urls
+    try:
+        return await _fly_connected(args, m, urls, speedup, log_dir, sitl)
+    finally:
+        if sitl is not None:
+            sitl.stop()
+
+
+async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
+    origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
+    gcs = GroundStation(
+        urls,
+        origin=origin,
+        system_id=m.swarm.gcs_system_id,
+        heartbeat_period=1.0 / speedup,
+        ardupilot_keepalive=1.0 / speedup,
+        lost_timeout=5.0 / speedup if speedup > 1 else 5.0,
+        stream_rates={
+            "GLOBAL_POSITION_INT": 1.0 / m.law.T * 2,
+            "SYS_STATUS": 1.0,
+            "GPS_RAW_INT": 1.0,
+            "EXTENDED_SYS_STATE": 2.0,
+        },
+    )
+    interrupted = False
+    async with gcs:
+        expected = m.sitl.count if sitl is not None else None
+        try:
+            ids = await gcs.wait_ready(count=expected, timeout=30.0, min_fix=3)
+        except TimeoutError as exc:
+            raise FlyError(f"vehicles not ready: {exc}") from None
+        if not ids:
+            raise FlyError(f"no vehicle answered on {urls}")
+        if sitl is None:
+            for warning in mission_mod.check_feasible(m, len(ids)):
+                print(f"{PROG}: warning: {warning}", file=sys.stderr)
+        print(f"{PROG}: {len(ids)} vehicles ready: {ids[0]}..{ids[-1]}")
+        print(f"{PROG}: {mission_mod.describe_budget(len(ids), m.law.T)}")
+        frame = gcs.origin
+        log = FlightLog(
+            log_dir,
+            ids,
+            origin=(frame.lat, frame.lon, frame.alt) if frame else (0.0, 0.0, 0.0),
+            mission_name=m.name,
+            stage_names=[s.name for s in m.stages],
+            stage_kinds=[s.kind for s in m.stages],
+        )
+        if hasattr(gcs, "add_tap"):
+            gcs.add_tap(log.tlog)
+        runner = Runner(m, gcs, ids, log=log, speedup=speedup)
+        loop = asyncio.get_running_loop()
+
+        def on_signal() -> None:
+            nonlocal interrupted
+            if interrupted:
+                print(f"{PROG}: already bringing the vehicles down; please wait", flush=True)
+                return
+            interrupted = True
+            print(f"{PROG}: interrupted: holding, then landing every vehicle", flush=True)
+            runner.request(Request(Command.INTERRUPT))
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, on_signal)
+        try:
+            summary = await runner.run()
+        finally:
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                loop.remove_signal_handler(sig)
+            log.close(locals().get("summary"))
+    from swarmgcs import report
+
+    print(report.summary_table(summary))
+    if not args.no_report:
+        try:
+            figures = report.write_figures(log_dir)
+            print(f"{PROG}: {len(figures)} figures")
+        except Exception as exc:  # the flight is over and logged; say why there are no figures
+            print(f"{PROG}: warning: no figures: {type(exc).__name__}: {exc}", file=sys.stderr)
+    print(f"{PROG}: log in {log_dir}")
+    if interrupted:
+        return 130
+    return 0 if summary["result"] == "ok" else 1

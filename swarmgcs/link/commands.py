@@ -1,0 +1,245 @@
+"""Commands with acknowledgement: typed errors, the wait registry, retries on a monotonic clock.
+
+The pattern (Skybrush server's "expect packet"): register the future that the reply will
+fulfil *before* the command goes out, so a reply that comes back faster than the sender
+resumes is never missed; resend on a per-attempt timeout measured on the loop's monotonic
+clock; raise a typed error that carries the vehicle's MAV_RESULT.
+
+Nothing here touches a socket: ``run_command`` is given a ``send(attempt)`` callable.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import struct
+from collections.abc import Callable, Hashable
+from enum import IntEnum
+from typing import Any
+
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+__all__ = [
+    "CommandError",
+    "CommandTimeout",
+    "Expectations",
+    "LinkError",
+    "MavResult",
+    "ParamError",
+    "UnknownVehicleError",
+    "command_name",
+    "decode_param_value",
+    "encode_param_value",
+    "run_command",
+]
+
+
+class MavResult(IntEnum):
+    """COMMAND_ACK.result (MAV_RESULT)."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+    CANCELLED = 6
+    COMMAND_LONG_ONLY = 7
+    COMMAND_INT_ONLY = 8
+    UNSUPPORTED_MAV_FRAME = 9
+
+    @classmethod
+    def _missing_(cls, value: object) -> MavResult | None:
+        if isinstance(value, int):  # a newer autopilot's result: keep the number, name it
+            obj = int.__new__(cls, value)
+            obj._name_ = f"UNKNOWN_{value}"
+            obj._value_ = value
+            return obj
+        return None
+
+
+def command_name(command: int) -> str:
+    """MAV_CMD number -> its name without the prefix (``NAV_TAKEOFF``), or the number."""
+    entry = mav.enums["MAV_CMD"].get(command)
+    if entry is None or entry.name.endswith("ENUM_END"):
+        return str(command)
+    return entry.name.removeprefix("MAV_CMD_")
+
+
+class LinkError(Exception):
+    """Base of the link layer's errors."""
+
+
+class UnknownVehicleError(LinkError, KeyError):
+    """A command names a system id the ground station has not heard."""
+
+    def __init__(self, sysid: int) -> None:
+        super().__init__(f"no vehicle with system id {sysid} has been heard")
+        self.sysid = sysid
+
+    def __str__(self) -> str:
+        return str(self.args[0])
+
+
+class CommandError(LinkError):
+    """The vehicle answered the command with a result other than ACCEPTED."""
+
+    def __init__(self, sysid: int, command: int, result: MavResult | int) -> None:
+        self.sysid = sysid
+        self.command = command
+        self.result = MavResult(result)
+        super().__init__(
+            f"vehicle {sysid}: {command_name(command)} refused with MAV_RESULT {self.result.name}"
+        )
+
+
+class CommandTimeout(LinkError, TimeoutError):  # noqa: N818 - the name the project uses
+    """No acknowledgement after every attempt."""
+
+    def __init__(self, sysid: int, command: int, attempts: int, timeout: float) -> None:
+        self.sysid = sysid
+        self.command = command
+        self.attempts = attempts
+        self.timeout = timeout
+        super().__init__(
+            f"vehicle {sysid}: no COMMAND_ACK for {command_name(command)} after "
+            f"{attempts} attempt(s) of {timeout:g} s"
+        )
+
+
+class ParamError(LinkError):
+    """A parameter could not be read or the vehicle did not take the value written."""
+
+    def __init__(self, sysid: int, name: str, reason: str) -> None:
+        self.sysid = sysid
+        self.name = name
+        self.reason = reason
+        super().__init__(f"vehicle {sysid}: parameter {name}: {reason}")
+
+
+class Expectations:
+    """Futures waiting for a reply, keyed by what the reply will be recognised by
+    (``("ack", sysid, command)``, ``("param", sysid, name)``). Several waiters may share a
+    key; a reply fulfils all of them."""
+
+    def __init__(self) -> None:
+        self._waiting: dict[Hashable, list[asyncio.Future[Any]]] = {}
+        self._locks: dict[Hashable, asyncio.Lock] = {}
+
+    def expect(self, key: Hashable) -> asyncio.Future[Any]:
+        """Register and return a future for the next reply with this key."""
+        fut: asyncio.Future[Any] = asyncio.get_running_loop().create_future()
+        self._waiting.setdefault(key, []).append(fut)
+        return fut
+
+    def fulfil(self, key: Hashable, value: Any) -> bool:
+        """Hand a reply to everyone waiting for it; False when nobody was."""
+        futs = self._waiting.pop(key, None)
+        if not futs:
+            return False
+        for f in futs:
+            if not f.done():
+                f.set_result(value)
+        return True
+
+    def discard(self, key: Hashable, fut: asyncio.Future[Any]) -> None:
+        """Stop waiting (timeout, cancel): forget this future."""
+        futs = self._waiting.get(key)
+        if futs and fut in futs:
+            futs.remove(fut)
+            if not futs:
+                del self._waiting[key]
+        if not fut.done():
+            fut.cancel()
+
+    def lock(self, key: Hashable) -> asyncio.Lock:
+        """One command of a kind in flight per vehicle: replies cannot be told apart."""
+        lk = self._locks.get(key)
+        if lk is None:
+            lk = self._locks[key] = asyncio.Lock()
+        return lk
+
+    def __len__(self) -> int:
+        return sum(len(v) for v in self._waiting.values())
+
+
+async def run_command(
+    expectations: Expectations,
+    send: Callable[[int], None],
+    sysid: int,
+    command: int,
+    *,
+    timeout: float,
+    retries: int,
+    clock: Callable[[], float],
+    progress_timeout: float | None = None,
+) -> Any:
+    """Send a command and wait for its COMMAND_ACK; return the ACK when ACCEPTED.
+
+    ``send(attempt)`` puts attempt 0, 1, ... on the wire (COMMAND_LONG's confirmation).
+    Each attempt waits ``timeout`` seconds of ``clock``; after ``retries`` resends the
+    command times out. IN_PROGRESS stops the resends and waits up to ``progress_timeout``
+    (default 10 * timeout) after each progress report for the final result.
+    Raises CommandError(result) or CommandTimeout.
+    """
+    key = ("ack", sysid, command)
+    progress_timeout = 10.0 * timeout if progress_timeout is None else progress_timeout
+    attempts = 0
+    async with expectations.lock(key):
+        fut = expectations.expect(key)  # registered before the first byte goes out
+        try:
+            while attempts <= retries:
+                send(attempts)
+                attempts += 1
+                deadline = clock() + timeout
+                while True:
+                    remaining = deadline - clock()
+                    if remaining <= 0:
+                        break
+                    done, _ = await asyncio.wait({fut}, timeout=remaining)
+                    if not done:
+                        continue  # re-check the clock: it, not the sleep, decides
+                    ack = fut.result()
+                    result = MavResult(ack.result)
+                    if result is MavResult.IN_PROGRESS:
+                        fut = expectations.expect(key)
+                        deadline = clock() + progress_timeout
+                        retries = -1  # no more resends: the vehicle is working on it
+                        continue
+                    if result is MavResult.ACCEPTED:
+                        return ack
+                    raise CommandError(sysid, command, result)
+            raise CommandTimeout(sysid, command, attempts, timeout)
+        finally:
+            expectations.discard(key, fut)
+
+
+# ---------------------------------------------------------------- parameter values
+_INT_FORMATS = {
+    mav.MAV_PARAM_TYPE_UINT8: "<B",
+    mav.MAV_PARAM_TYPE_INT8: "<b",
+    mav.MAV_PARAM_TYPE_UINT16: "<H",
+    mav.MAV_PARAM_TYPE_INT16: "<h",
+    mav.MAV_PARAM_TYPE_UINT32: "<I",
+    mav.MAV_PARAM_TYPE_INT32: "<i",
+}
+
+
+def encode_param_value(value: float, param_type: int, *, bytewise: bool) -> float:
+    """The float that goes in PARAM_SET.param_value. ArduPilot casts integers to float;
+    PX4 copies the integer's bytes into the float (``bytewise``)."""
+    if bytewise and param_type in _INT_FORMATS:
+        raw = struct.pack(_INT_FORMATS[param_type], int(value)).ljust(4, b"\0")
+        return struct.unpack("<f", raw)[0]
+    return float(value)
+
+
+def decode_param_value(value: float, param_type: int, *, bytewise: bool) -> float | int:
+    """PARAM_VALUE.param_value -> the parameter's value (int for integer types)."""
+    if param_type in _INT_FORMATS:
+        if bytewise:
+            fmt = _INT_FORMATS[param_type]
+            raw = struct.pack("<f", value)[: struct.calcsize(fmt)]
+            return struct.unpack(fmt, raw)[0]
+        return round(value) if math.isfinite(value) else 0
+    return float(value)

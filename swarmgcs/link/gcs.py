@@ -1,0 +1,1179 @@
+"""The ground station: many MAVLink vehicles in one asyncio loop.
+
+``GroundStation`` owns the connections, the shared codec, the vehicle table, the routes
+(system id -> the peer it was heard from), the table of inbound message handlers, and the
+background tasks (1 Hz GCS heartbeat, lost detection and rates, setpoint keep-alive, stream
+requests for each new vehicle) in one TaskGroup. It is an async context manager:
+
+    async with GroundStation("udpout:127.0.0.1:14541-14560", origin=frame) as gcs:
+        ids = await gcs.wait_ready(count=20)
+        await gcs.fleet.set_mode(ModeIntent.GUIDED)
+        await gcs.fleet.arm()
+        await gcs.fleet.takeoff(10.0)
+        xyz = gcs.table.positions_enu()          # (n, 3), row order = gcs.table.rows
+        gcs.send_setpoints_enu(ids, goals, vel)  # one SET_POSITION_TARGET_GLOBAL_INT each
+
+Vehicle ids. A MAVLink system id has 8 bits, so one network (one system id space, as
+MAVLink routes) holds at most 254 vehicles. Every ``sysid`` argument and table id here is
+a vehicle id: the system id itself for network 0 (all connections given as ``urls``), and
+``network * 256 + system id`` for the k-th entry of ``networks=[...]``, which is how a
+ground station holds thousands of vehicles (e.g. 250 per SITL process or per radio).
+
+Data flows one way: bytes -> codec -> handler -> table; setpoints -> codec -> bytes.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import math
+from collections import deque
+from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Any, TypeVar
+
+import numpy as np
+from numpy.typing import ArrayLike
+from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from swarmgcs.geo import MissionFrame
+
+from .codec import Codec, MAVLinkMessage
+from .commands import (
+    CommandError,
+    CommandTimeout,
+    Expectations,
+    LinkError,
+    MavResult,
+    ParamError,
+    UnknownVehicleError,
+    decode_param_value,
+    encode_param_value,
+    run_command,
+)
+from .modes import (
+    Autopilot,
+    CopterMode,
+    FlightMode,
+    ModeIntent,
+    Px4Mode,
+    decode_mode,
+    family_of,
+    mode_command_params,
+    resolve_mode,
+)
+from .state import VehicleState, VehicleTable
+from .transports import Connection, Peer, open_connection
+from .urls import ConnectionURL, Scheme, parse_urls
+
+__all__ = [
+    "EventKind",
+    "Fleet",
+    "FleetError",
+    "FleetResult",
+    "GroundStation",
+    "LinkConfig",
+    "LinkEvent",
+]
+
+T = TypeVar("T")
+
+MAX_NETWORKS = 1 << 15
+"""Networks (system id spaces) a ground station can hold; vehicle id = network * 256 + sysid."""
+TYPE_MASK_POS_VEL = 0x0DC0
+"""SET_POSITION_TARGET type_mask: position + velocity; acceleration, yaw, yaw rate ignored."""
+FORCE_DISARM_MAGIC = 21196.0
+_UINT16_MAX = 0xFFFF
+_ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
+_NAN = math.nan
+
+_DATA_STREAM_OF = {
+    "GLOBAL_POSITION_INT": mav.MAV_DATA_STREAM_POSITION,
+    "LOCAL_POSITION_NED": mav.MAV_DATA_STREAM_POSITION,
+    "SYS_STATUS": mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "GPS_RAW_INT": mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "EXTENDED_SYS_STATE": mav.MAV_DATA_STREAM_EXTENDED_STATUS,
+    "ATTITUDE": mav.MAV_DATA_STREAM_EXTRA1,
+}
+"""The REQUEST_DATA_STREAM group that carries each message (ArduPilot's grouping)."""
+
+
+def _default_streams() -> dict[str, float]:
+    return {
+        "GLOBAL_POSITION_INT": 10.0,
+        "SYS_STATUS": 1.0,
+        "GPS_RAW_INT": 1.0,
+        "EXTENDED_SYS_STATE": 1.0,
+    }
+
+
+@dataclass
+class LinkConfig:
+    """Settings of the link layer (times in seconds of the monotonic clock)."""
+
+    system_id: int = 255
+    """Our MAVLink system id; ArduPilot's GCS failsafe listens to SYSID_MYGCS (255)."""
+    component_id: int = mav.MAV_COMP_ID_MISSIONPLANNER
+    """Our component id (190)."""
+    heartbeat_period: float = 1.0
+    """GCS HEARTBEAT period."""
+    lost_timeout: float = 5.0
+    """A vehicle silent this long is marked lost; its next message takes it back."""
+    housekeeping_period: float = 0.1
+    """How often lost detection runs."""
+    rate_period: float = 1.0
+    """How often per-message rates and packet loss are refreshed."""
+    command_timeout: float = 1.0
+    """Wait for each attempt's COMMAND_ACK (or PARAM_VALUE)."""
+    command_retries: int = 3
+    """Resends after the first attempt before CommandTimeout."""
+    request_streams: bool = True
+    """Ask each new (or regained) vehicle for ``stream_rates``."""
+    stream_rates: dict[str, float] = field(default_factory=_default_streams)
+    """Message name -> rate (Hz) to ask for; GLOBAL_POSITION_INT at 1/T or faster."""
+    ardupilot_keepalive: float = 1.0
+    """Longest gap between setpoints to an ArduPilot vehicle: the last one is resent as a
+    hold when the caller is silent this long (GUIDED stops a velocity target at 3 s)."""
+    px4_keepalive: float = 0.2
+    """The same for PX4, whose OFFBOARD needs a stream above 2 Hz."""
+    offboard_preroll: float = 1.0
+    """Stream setpoints this long before asking PX4 for OFFBOARD."""
+    signing_key: bytes | None = None
+    """MAVLink 2 signing key (32 bytes); None sends unsigned."""
+    auto_origin: bool = True
+    """Without a mission origin, take the first vehicle's home as the origin."""
+
+
+class EventKind(Enum):
+    FOUND = "found"
+    LOST = "lost"
+    REGAINED = "regained"
+    STREAMS = "streams"
+    STREAMS_FAILED = "streams_failed"
+    ORIGIN = "origin"
+    REROUTED = "rerouted"
+
+
+@dataclass(frozen=True, slots=True)
+class LinkEvent:
+    kind: EventKind
+    sysid: int
+    time: float
+    detail: str = ""
+
+
+class FleetError(LinkError):
+    """Some vehicles of a fleet operation failed; ``result`` has every vehicle's outcome."""
+
+    def __init__(self, result: FleetResult) -> None:
+        self.result = result
+        shown = ", ".join(f"{s}: {e}" for s, e in sorted(result.errors.items())[:5])
+        more = len(result.errors) - 5
+        super().__init__(
+            f"{result.operation}: {len(result.errors)} of {len(result)} vehicles failed ({shown}"
+            + (f", and {more} more" if more > 0 else "")
+            + ")"
+        )
+
+
+@dataclass
+class FleetResult(Mapping[int, Any]):
+    """Each vehicle's outcome of a fleet operation: its return value or its exception."""
+
+    operation: str
+    returned: dict[int, Any]
+    """System id -> the value its operation returned."""
+    errors: dict[int, BaseException]
+    """System id -> the exception its operation raised."""
+
+    def __getitem__(self, sysid: int) -> Any:
+        if sysid in self.errors:
+            return self.errors[sysid]
+        return self.returned[sysid]
+
+    def __iter__(self):
+        return iter(sorted({*self.returned, *self.errors}))
+
+    def __len__(self) -> int:
+        return len(self.returned) + len(self.errors)
+
+    @property
+    def ok(self) -> bool:
+        return not self.errors
+
+    @property
+    def succeeded(self) -> list[int]:
+        return sorted(self.returned)
+
+    @property
+    def failed(self) -> list[int]:
+        return sorted(self.errors)
+
+    def raise_on_failure(self) -> FleetResult:
+        if self.errors:
+            raise FleetError(self)
+        return self
+
+
+class Fleet:
+    """Run one command on all (or selected) vehicles concurrently.
+
+    Each method returns a FleetResult; with ``check=True`` (the default) it raises
+    FleetError after every vehicle has finished if any failed, so a partial failure is
+    never silent. ``sysids=None`` means every vehicle in the table.
+    """
+
+    def __init__(self, gcs: GroundStation) -> None:
+        self._gcs = gcs
+
+    async def run(
+        self,
+        operation: str,
+        op: Callable[[int], Awaitable[T]],
+        sysids: Iterable[int] | None = None,
+        *,
+        check: bool = True,
+        limit: int | None = None,
+    ) -> FleetResult:
+        ids = self._gcs.sysids() if sysids is None else [int(s) for s in sysids]
+        values: dict[int, Any] = {}
+        errors: dict[int, BaseException] = {}
+        sem = asyncio.Semaphore(limit) if limit else None
+
+        async def one(sysid: int) -> None:
+            try:
+                if sem is None:
+                    values[sysid] = await op(sysid)
+                else:
+                    async with sem:
+                        values[sysid] = await op(sysid)
+            except Exception as exc:  # collected, reported below: never lost
+                errors[sysid] = exc
+
+        async with asyncio.TaskGroup() as tg:
+            for s in ids:
+                tg.create_task(one(s))
+        result = FleetResult(operation, values, errors)
+        return result.raise_on_failure() if check else result
+
+    async def set_mode(self, mode: FlightMode | ModeIntent | str, sysids=None, **kw) -> FleetResult:
+        return await self.run(
+            f"set mode {mode}", lambda s: self._gcs.set_mode(s, mode), sysids, **kw
+        )
+
+    async def arm(self, sysids=None, **kw) -> FleetResult:
+        return await self.run("arm", self._gcs.arm, sysids, **kw)
+
+    async def disarm(self, sysids=None, *, force: bool = False, **kw) -> FleetResult:
+        return await self.run("disarm", lambda s: self._gcs.disarm(s, force=force), sysids, **kw)
+
+    async def takeoff(self, altitude: float, sysids=None, **kw) -> FleetResult:
+        return await self.run(
+            f"take off to {altitude:g} m", lambda s: self._gcs.takeoff(s, altitude), sysids, **kw
+        )
+
+    async def land(self, sysids=None, **kw) -> FleetResult:
+        return await self.run("land", self._gcs.land, sysids, **kw)
+
+    async def rtl(self, sysids=None, **kw) -> FleetResult:
+        return await self.run("return to launch", self._gcs.rtl, sysids, **kw)
+
+    async def set_param(self, name: str, value: float, sysids=None, **kw) -> FleetResult:
+        return await self.run(
+            f"set {name}", lambda s: self._gcs.set_param(s, name, value), sysids, **kw
+        )
+
+    async def get_param(self, name: str, sysids=None, **kw) -> FleetResult:
+        return await self.run(f"get {name}", lambda s: self._gcs.get_param(s, name), sysids, **kw)
+
+    async def set_message_interval(
+        self, message: str | int, rate_hz: float | None, sysids=None, **kw
+    ) -> FleetResult:
+        return await self.run(
+            f"set {message} interval",
+            lambda s: self._gcs.set_message_interval(s, message, rate_hz),
+            sysids,
+            **kw,
+        )
+
+
+Handler = Callable[[MAVLinkMessage, int, float], None]
+
+
+class GroundStation:
+    """Connections, vehicle table, commands, fleet operations and setpoint streaming."""
+
+    def __init__(
+        self,
+        urls: str | Sequence[str] | Sequence[ConnectionURL] = (),
+        *,
+        networks: Sequence[str | Sequence[str]] | None = None,
+        origin: MissionFrame | tuple[float, float, float] | None = None,
+        config: LinkConfig | None = None,
+        clock: Callable[[], float] | None = None,
+        **overrides: Any,
+    ) -> None:
+        cfg = config or LinkConfig()
+        if overrides:
+            cfg = dataclasses.replace(cfg, **overrides)
+        self.config = cfg
+        self.urls: list[tuple[int, ConnectionURL]] = []
+        """(network, connection) for each connection to open."""
+        if networks is not None and urls:
+            raise ValueError("give either urls (one network) or networks, not both")
+        for net, spec in enumerate([urls] if networks is None else networks):
+            if isinstance(spec, str) or (spec and isinstance(next(iter(spec)), str)):
+                parsed = parse_urls(spec)  # type: ignore[arg-type]
+            else:
+                parsed = list(spec)  # type: ignore[arg-type]
+            self.urls.extend((net, u) for u in parsed)
+        if len({n for n, _ in self.urls}) > MAX_NETWORKS:
+            raise ValueError(f"at most {MAX_NETWORKS} networks")
+        if isinstance(origin, tuple):
+            origin = MissionFrame(*origin)
+        self.codecs: dict[int, Codec] = {}
+        """One codec per network: sequence numbers are tracked per (network, sysid, compid)."""
+        self.codec = self._codec_of(0)
+        self.table = VehicleTable(origin)
+        self.connections: list[Connection] = []
+        self.routes: dict[int, Peer] = {}
+        """System id -> the peer (connection and address) it was last heard from."""
+        self.expectations = Expectations()
+        self.events: deque[LinkEvent] = deque(maxlen=10_000)
+        self.statustext: deque[tuple[float, int, int, str]] = deque(maxlen=1000)
+        """(time, sysid, severity, text) of the latest STATUSTEXT messages."""
+        self.ignored_messages = 0
+        """Messages from unknown systems (before their heartbeat) or other components."""
+        self.handler_errors = 0
+        self.stream_method: dict[int, str] = {}
+        """How each vehicle's streams were set up: "interval", "data_stream" or "failed"."""
+        self.fleet = Fleet(self)
+        self._listeners: list[Callable[[LinkEvent], None]] = []
+        self._taps: list[Callable[[bytes], None]] = []
+        self._param_types: dict[tuple[int, str], int] = {}
+        self._clock_arg = clock
+        self._clock: Callable[[], float] = clock or _unstarted_clock
+        self._t0 = 0.0
+        self._tg: asyncio.TaskGroup | None = None
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._stream_tasks: dict[int, asyncio.Task[Any]] = {}
+        self._closing = False
+        self.dispatch: dict[int, Handler] = {
+            mav.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._on_global_position_int,
+            mav.MAVLINK_MSG_ID_GPS_RAW_INT: self._on_gps_raw_int,
+            mav.MAVLINK_MSG_ID_SYS_STATUS: self._on_sys_status,
+            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_sys_state,
+            mav.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
+            mav.MAVLINK_MSG_ID_PARAM_VALUE: self._on_param_value,
+            mav.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
+        }
+        """Inbound message id -> handler(msg, row, now). Extend it to read more messages."""
+
+    # ================================================================ lifecycle
+    async def __aenter__(self) -> GroundStation:
+        loop = asyncio.get_running_loop()
+        if self._clock_arg is None:
+            self._clock = loop.time
+        self._t0 = self._clock()
+        self._closing = False
+        self._tg = asyncio.TaskGroup()
+        await self._tg.__aenter__()
+        try:
+            for net, url in self.urls:
+                await self.add_connection(url, net)
+            self._spawn(self._heartbeat_loop())
+            self._spawn(self._housekeeping_loop())
+            self._spawn(self._keepalive_loop())
+        except BaseException as exc:
+            await self.__aexit__(type(exc), exc, exc.__traceback__)
+            raise
+        return self
+
+    async def __aexit__(self, exc_type, exc, tb) -> bool:
+        self._closing = True
+        for t in list(self._tasks):
+            t.cancel()
+        for conn in self.connections:
+            conn.close()
+        tg, self._tg = self._tg, None
+        if tg is not None:
+            # The body's own exception propagates as it is (not wrapped in an
+            # ExceptionGroup); a background task's failure still raises from here.
+            if exc_type is not None and issubclass(exc_type, asyncio.CancelledError):
+                await tg.__aexit__(exc_type, exc, tb)
+            else:
+                await tg.__aexit__(None, None, None)
+        return False
+
+    def _codec_of(self, network: int) -> Codec:
+        codec = self.codecs.get(network)
+        if codec is None:
+            cfg = self.config
+            codec = self.codecs[network] = Codec(
+                cfg.system_id, cfg.component_id, signing_key=cfg.signing_key
+            )
+        return codec
+
+    async def add_connection(self, url: str | ConnectionURL, network: int = 0) -> list[Connection]:
+        """Open one more connection (or several, for a port range) while running."""
+        if not 0 <= network < MAX_NETWORKS:
+            raise ValueError(f"network {network} is outside 0-{MAX_NETWORKS - 1}")
+        urls = parse_urls(url) if isinstance(url, str) else [url]
+        out = []
+        for u in urls:
+            conn = open_connection(u, self._codec_of(network), self._on_messages)
+            conn.network = network
+            conn.taps = self._taps
+            await conn.open()
+            self.connections.append(conn)
+            if conn.needs_runner:
+                self._spawn(conn.run())
+            out.append(conn)
+            for peer in conn.peers.values():  # udpout, tcp, serial: say hello now
+                self._send_heartbeat(peer)
+        return out
+
+    def _spawn(self, coro: Awaitable[Any]) -> asyncio.Task[Any] | None:
+        if self._tg is None or self._closing:
+            coro.close()  # type: ignore[attr-defined]
+            return None
+        task = self._tg.create_task(coro)  # type: ignore[arg-type]
+        self._tasks.add(task)
+        task.add_done_callback(self._tasks.discard)
+        return task
+
+    def now(self) -> float:
+        """The ground station's monotonic clock (seconds)."""
+        return self._clock()
+
+    # ================================================================ events
+    def add_tap(self, tap: Callable[[bytes], None]) -> None:
+        """Call ``tap(data)`` with every datagram received and every frame sent, on every
+        connection (now and later): a flight log's tlog. Keep it cheap: it is the hot path."""
+        self._taps.append(tap)
+        for conn in self.connections:
+            conn.taps = self._taps
+
+    def subscribe(self, listener: Callable[[LinkEvent], None]) -> None:
+        """Call ``listener(event)`` for every LinkEvent (found, lost, regained, ...)."""
+        self._listeners.append(listener)
+
+    def _emit(self, kind: EventKind, sysid: int, now: float, detail: str = "") -> None:
+        ev = LinkEvent(kind, sysid, now, detail)
+        self.events.append(ev)
+        for cb in self._listeners:
+            try:
+                cb(ev)
+            except Exception:
+                self.handler_errors += 1
+
+    # ================================================================ inbound
+    def _on_messages(self, peer: Peer, msgs: list[MAVLinkMessage]) -> None:
+        """The sink of every connection: route, bookkeep, dispatch. The hot path."""
+        now = self._clock()
+        t = self.table
+        rows = t.rows
+        dispatch = self.dispatch
+        colmap = t.msg_column
+        counts = t._counts
+        last_heard = t._last_heard
+        base = peer.conn.network << 8
+        for m in msgs:
+            h = m._header
+            sysid = base | h.srcSystem  # the vehicle id: system id within its network
+            msgid = h.msgId
+            row = rows.get(sysid)
+            if row is None:
+                if msgid != mav.MAVLINK_MSG_ID_HEARTBEAT or not self._is_vehicle(m, h.srcSystem):
+                    self.ignored_messages += 1
+                    continue
+                row = self._learn(m, peer, now, sysid)
+                counts = t._counts  # the table may have grown: take the new arrays
+                last_heard = t._last_heard
+            elif h.srcComponent != t._compid[row]:
+                self.ignored_messages += 1
+                continue
+            if self.routes.get(sysid) is not peer:
+                self._reroute(sysid, peer, now)
+            last_heard[row] = now
+            if t._lost[row]:
+                self._regain(row, sysid, now)
+            k = colmap.get(msgid)
+            if k is not None:
+                counts[row, k] += 1
+            handler = dispatch.get(msgid)
+            if handler is not None:
+                try:
+                    handler(m, row, now)
+                except Exception:
+                    self.handler_errors += 1
+
+    def _is_vehicle(self, hb: MAVLinkMessage, sysid: int) -> bool:
+        return (
+            sysid != self.config.system_id
+            and 1 <= sysid <= 254
+            and hb.autopilot != mav.MAV_AUTOPILOT_INVALID
+            and hb.type != mav.MAV_TYPE_GCS
+        )
+
+    def _learn(self, hb: MAVLinkMessage, peer: Peer, now: float, sysid: int) -> int:
+        t = self.table
+        row = t.add(sysid)
+        t._system_id[row] = hb._header.srcSystem
+        t._network[row] = peer.conn.network
+        t._compid[row] = hb._header.srcComponent
+        t._first_heard[row] = now
+        self.routes[sysid] = peer
+        self._emit(EventKind.FOUND, sysid, now, str(peer.conn.url))
+        self._schedule_stream_request(sysid)
+        return row
+
+    def _reroute(self, sysid: int, peer: Peer, now: float) -> None:
+        old = self.routes.get(sysid)
+        self.routes[sysid] = peer
+        if old is not None:
+            self._emit(EventKind.REROUTED, sysid, now, f"{old} -> {peer}")
+
+    def _regain(self, row: int, sysid: int, now: float) -> None:
+        self.table._lost[row] = False
+        self._emit(EventKind.REGAINED, sysid, now)
+        self._schedule_stream_request(sysid)  # it may have rebooted and forgotten them
+
+    # ---------------------------------------------------------------- handlers
+    def _on_heartbeat(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        t = self.table
+        t._last_heartbeat[row] = now
+        t._autopilot[row] = m.autopilot
+        t._mav_type[row] = m.type
+        t._base_mode[row] = m.base_mode
+        t._system_status[row] = m.system_status
+        t._armed[row] = bool(m.base_mode & _ARMED)
+        if m.custom_mode != t._custom_mode[row] or t._mode[row] is None:
+            t._custom_mode[row] = m.custom_mode
+            t._mode[row] = decode_mode(m.autopilot, m.custom_mode, m.base_mode)
+
+    def _on_global_position_int(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        t = self.table
+        t._lat[row] = m.lat * 1e-7
+        t._lon[row] = m.lon * 1e-7
+        t._alt_msl[row] = m.alt * 1e-3
+        t._alt_rel[row] = m.relative_alt * 1e-3
+        v = t._vel_enu
+        v[row, 0] = m.vy * 0.01  # NED cm/s -> ENU m/s
+        v[row, 1] = m.vx * 0.01
+        v[row, 2] = m.vz * -0.01
+        t._heading[row] = m.hdg * 0.01 if m.hdg != _UINT16_MAX else _NAN
+        t._last_position[row] = now
+        t.position_version += 1
+        if t.frame is None and self.config.auto_origin:
+            home = (m.alt - m.relative_alt) * 1e-3
+            self.set_origin(m.lat * 1e-7, m.lon * 1e-7, home)
+            self._emit(EventKind.ORIGIN, int(t._sysid[row]), now, str(t.frame))
+
+    def _on_gps_raw_int(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        t = self.table
+        t._gps_fix[row] = m.fix_type
+        t._satellites[row] = m.satellites_visible if m.satellites_visible != 255 else -1
+
+    def _on_sys_status(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        t = self.table
+        t._battery_voltage[row] = (
+            m.voltage_battery * 1e-3 if m.voltage_battery != _UINT16_MAX else _NAN
+        )
+        t._battery_remaining[row] = m.battery_remaining if m.battery_remaining >= 0 else _NAN
+
+    def _on_extended_sys_state(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        self.table._landed_state[row] = m.landed_state
+
+    def _on_command_ack(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        if m.target_system in (0, self.config.system_id):
+            self.expectations.fulfil(("ack", int(self.table._sysid[row]), m.command), m)
+
+    def _on_param_value(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        sysid = int(self.table._sysid[row])
+        self._param_types[(sysid, m.param_id)] = m.param_type
+        self.expectations.fulfil(("param", sysid, m.param_id), m)
+
+    def _on_statustext(self, m: MAVLinkMessage, row: int, now: float) -> None:
+        self.statustext.append((now, int(self.table._sysid[row]), m.severity, m.text))
+
+    # ================================================================ background tasks
+    async def _periodic(self, period: float, body: Callable[[float], None]) -> None:
+        """Run body(now) every period on absolute deadlines (no drift, no catch-up burst)."""
+        deadline = self._clock()
+        while True:
+            now = self._clock()
+            body(now)
+            deadline += period
+            if deadline < now:
+                deadline = now + period
+            await asyncio.sleep(max(0.0, deadline - self._clock()))
+
+    async def _heartbeat_loop(self) -> None:
+        await self._periodic(self.config.heartbeat_period, self._heartbeat_tick)
+
+    def _heartbeat_tick(self, now: float) -> None:
+        targets: dict[int, Peer] = {}
+        for conn in self.connections:
+            if conn.url.scheme is not Scheme.UDPIN:
+                for peer in conn.peers.values():
+                    targets[id(peer)] = peer
+        for peer in self.routes.values():
+            targets[id(peer)] = peer
+        for peer in targets.values():
+            self._send_heartbeat(peer)
+
+    def _send_heartbeat(self, peer: Peer) -> None:
+        peer.send(
+            mav.MAVLink_heartbeat_message(
+                mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
+            )
+        )
+
+    async def _housekeeping_loop(self) -> None:
+        last_rates = [self._clock()]
+
+        def tick(now: float) -> None:
+            self._detect_lost(now)
+            if now - last_rates[0] >= self.config.rate_period:
+                self._refresh_rates(now)
+                last_rates[0] = now
+
+        await self._periodic(self.config.housekeeping_period, tick)
+
+    def _detect_lost(self, now: float) -> None:
+        t = self.table
+        n = len(t)
+        if not n:
+            return
+        lost = t._lost[:n]
+        with np.errstate(invalid="ignore"):
+            newly = np.flatnonzero(~lost & (now - t._last_heard[:n] > self.config.lost_timeout))
+        for r in newly.tolist():
+            lost[r] = True
+            self._emit(EventKind.LOST, int(t._sysid[r]), now)
+
+    def _refresh_rates(self, now: float) -> None:
+        t = self.table
+        t.update_rates(now)
+        for r in range(len(t)):
+            codec = self.codecs.get(int(t._network[r]))
+            if codec is None:
+                continue
+            st = codec.sources.get((int(t._system_id[r]) << 8) | int(t._compid[r]))
+            if st is not None:
+                t._packets_received[r] = st.received
+                t._packets_lost[r] = st.lost
+
+    def _keepalive_step(self) -> float:
+        return 0.25 * min(self.config.px4_keepalive, self.config.ardupilot_keepalive)
+
+    async def _keepalive_loop(self) -> None:
+        await self._periodic(self._keepalive_step(), self._keepalive_tick)
+
+    def _keepalive_tick(self, now: float) -> None:
+        t = self.table
+        n = len(t)
+        if not n:
+            return
+        active = t._sp_active[:n]
+        if not active.any():
+            return
+        limit = np.where(
+            t._autopilot[:n] == Autopilot.PX4,
+            self.config.px4_keepalive,
+            self.config.ardupilot_keepalive,
+        )
+        # resend so that no gap exceeds the limit (the check runs every step)
+        due = np.flatnonzero(active & (now - t._sp_time[:n] >= limit - self._keepalive_step()))
+        if due.size:
+            self._send_rows(
+                due,
+                t._sp_lat_e7[due],
+                t._sp_lon_e7[due],
+                t._sp_alt[due],
+                np.zeros((due.size, 3)),
+                now,
+            )
+
+    # ---------------------------------------------------------------- stream requests
+    def _schedule_stream_request(self, sysid: int) -> None:
+        if not self.config.request_streams or not self.config.stream_rates:
+            return
+        old = self._stream_tasks.get(sysid)
+        if old is not None and not old.done():
+            return
+        task = self._spawn(self._request_streams(sysid))
+        if task is not None:
+            self._stream_tasks[sysid] = task
+
+    async def _request_streams(self, sysid: int) -> None:
+        """SET_MESSAGE_INTERVAL for each stream; REQUEST_DATA_STREAM where refused."""
+        fallback: dict[int, float] = {}
+        methods = set()
+        for name, rate in self.config.stream_rates.items():
+            try:
+                await self.set_message_interval(sysid, name, rate)
+                methods.add("interval")
+            except (CommandError, CommandTimeout):
+                group = _DATA_STREAM_OF.get(name)
+                if group is not None:
+                    fallback[group] = max(rate, fallback.get(group, 0.0))
+            except LinkError:  # vehicle vanished from the routes: nothing to do
+                return
+        for group, rate in fallback.items():
+            for _ in range(2):  # no acknowledgement exists for this one: say it twice
+                self.request_data_stream(sysid, group, rate)
+            methods.add("data_stream")
+        row = self.table.rows.get(sysid)
+        if row is not None:
+            self.table._streams_requested[row] = True
+        how = "+".join(sorted(methods)) or "failed"
+        self.stream_method[sysid] = how
+        kind = EventKind.STREAMS if methods else EventKind.STREAMS_FAILED
+        self._emit(kind, sysid, self._clock(), how)
+
+    # ================================================================ vehicles
+    def sysids(self) -> list[int]:
+        """Every vehicle heard, in system id order."""
+        return sorted(self.table.rows)
+
+    def state(self, sysid: int) -> VehicleState:
+        """A copy of one vehicle's state."""
+        return self.table.state(sysid)
+
+    def set_origin(self, lat: float, lon: float, alt: float = 0.0) -> MissionFrame:
+        """Set the mission origin that ENU positions and setpoints are measured from."""
+        self.table.frame = MissionFrame(float(lat), float(lon), float(alt))
+        return self.table.frame
+
+    @property
+    def origin(self) -> MissionFrame | None:
+        return self.table.frame
+
+    def _route(self, sysid: int) -> Peer:
+        peer = self.routes.get(sysid)
+        if peer is None:
+            raise UnknownVehicleError(sysid)
+        return peer
+
+    async def wait_until(
+        self, predicate: Callable[[], bool], timeout: float, poll: float = 0.05
+    ) -> bool:
+        """Poll ``predicate`` until it holds (True) or ``timeout`` passes (False)."""
+        deadline = self._clock() + timeout
+        while True:
+            if predicate():
+                return True
+            if self._clock() >= deadline:
+                return False
+            await asyncio.sleep(poll)
+
+    async def wait_for_vehicles(
+        self,
+        count: int | None = None,
+        sysids: Iterable[int] | None = None,
+        *,
+        timeout: float = 10.0,
+        need_position: bool = False,
+    ) -> list[int]:
+        """Wait for ``count`` vehicles, or for the named ones, or (neither) for ``timeout``.
+
+        Returns the vehicles found; raises TimeoutError naming what is missing."""
+        wanted = None if sysids is None else {int(s) for s in sysids}
+        t = self.table
+
+        def ready_ids() -> list[int]:
+            ids = [
+                s
+                for s, r in t.rows.items()
+                if not t._lost[r] and (not need_position or not math.isnan(t._lat[r]))
+            ]
+            return sorted(ids)
+
+        def done() -> bool:
+            ids = ready_ids()
+            if wanted is not None:
+                return wanted.issubset(ids)
+            return count is not None and len(ids) >= count
+
+        ok = await self.wait_until(done, timeout)
+        ids = ready_ids()
+        if ok or (wanted is None and count is None):
+            return sorted(wanted) if wanted is not None else ids
+        what = "with a position " if need_position else ""
+        if wanted is not None:
+            missing = sorted(wanted.difference(ids))
+            raise TimeoutError(f"vehicles {missing} not heard {what}within {timeout:g} s")
+        raise TimeoutError(f"{len(ids)} of {count} vehicles heard {what}within {timeout:g} s")
+
+    async def wait_ready(
+        self,
+        count: int | None = None,
+        sysids: Iterable[int] | None = None,
+        *,
+        timeout: float = 30.0,
+        min_fix: int = 0,
+    ) -> list[int]:
+        """Wait until the vehicles are heard, have a position, their streams are set up,
+        and (``min_fix``) a GPS fix of at least that MAV_GPS_FIX_TYPE."""
+        t = self.table
+        ids = await self.wait_for_vehicles(count, sysids, timeout=timeout, need_position=True)
+
+        def streams_and_fix() -> bool:
+            for s in ids:
+                r = t.rows[s]
+                if self.config.request_streams and not t._streams_requested[r]:
+                    return False
+                if t._gps_fix[r] < min_fix:
+                    return False
+            return True
+
+        if not await self.wait_until(streams_and_fix, timeout):
+            raise TimeoutError(f"vehicles {ids} found but not ready within {timeout:g} s")
+        return ids
+
+    # ================================================================ commands
+    async def command_long(
+        self,
+        sysid: int,
+        command: int,
+        p1: float = 0.0,
+        p2: float = 0.0,
+        p3: float = 0.0,
+        p4: float = 0.0,
+        p5: float = 0.0,
+        p6: float = 0.0,
+        p7: float = 0.0,
+        *,
+        timeout: float | None = None,
+        retries: int | None = None,
+    ) -> MAVLinkMessage:
+        """COMMAND_LONG with acknowledgement; returns the ACCEPTED COMMAND_ACK.
+
+        Raises CommandError (carrying MAV_RESULT), CommandTimeout, UnknownVehicleError."""
+        self._route(sysid)
+        compid = int(self.table._compid[self.table.row_of(sysid)])
+
+        def send(attempt: int) -> None:
+            self._route(sysid).send(
+                mav.MAVLink_command_long_message(
+                    sysid & 0xFF, compid, command, min(attempt, 255), p1, p2, p3, p4, p5, p6, p7
+                )
+            )
+
+        return await run_command(
+            self.expectations,
+            send,
+            sysid,
+            command,
+            timeout=self.config.command_timeout if timeout is None else timeout,
+            retries=self.config.command_retries if retries is None else retries,
+            clock=self._clock,
+        )
+
+    def autopilot(self, sysid: int) -> Autopilot:
+        return Autopilot.from_heartbeat(int(self.table._autopilot[self.table.row_of(sysid)]))
+
+    async def set_mode(self, sysid: int, mode: FlightMode | ModeIntent | str) -> FlightMode:
+        """Switch flight mode (MAV_CMD_DO_SET_MODE); returns the family's mode used.
+
+        PX4 OFFBOARD first streams a hold setpoint for ``offboard_preroll`` seconds.
+        Leaving for a non-guided mode stops this vehicle's setpoint keep-alive."""
+        target = resolve_mode(self.autopilot(sysid), mode)
+        if target is Px4Mode.OFFBOARD:
+            await self._offboard_preroll(sysid)
+        elif target is not CopterMode.GUIDED:
+            self.stop_setpoints([sysid])
+        await self.command_long(sysid, mav.MAV_CMD_DO_SET_MODE, *mode_command_params(target))
+        return target
+
+    async def _offboard_preroll(self, sysid: int) -> None:
+        t = self.table
+        r = t.row_of(sysid)
+        if t._sp_active[r] and self._clock() - t._sp_time[r] < 0.5:
+            return
+        if math.isnan(t._lat[r]):
+            raise LinkError(f"vehicle {sysid}: no position yet to hold while entering OFFBOARD")
+        self.hold_position([sysid])
+        await asyncio.sleep(self.config.offboard_preroll)
+
+    async def arm(self, sysid: int) -> MAVLinkMessage:
+        return await self.command_long(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage:
+        """Disarm; ``force`` disarms even in flight (ArduPilot and PX4 magic 21196)."""
+        return await self.command_long(
+            sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM_MAGIC if force else 0.0
+        )
+
+    async def takeoff(self, sysid: int, altitude: float) -> MAVLinkMessage:
+        """Take off to ``altitude`` metres above home (MAV_CMD_NAV_TAKEOFF).
+
+        ArduPilot takes param7 relative to home; PX4 takes it above mean sea level, so
+        for PX4 the home altitude is added (it needs a position first)."""
+        t = self.table
+        r = t.row_of(sysid)
+        if family_of(t._autopilot[r]) is Autopilot.PX4:
+            home = t._alt_msl[r] - t._alt_rel[r]
+            if math.isnan(home):
+                raise LinkError(f"vehicle {sysid}: no position yet, PX4 takeoff needs home")
+            return await self.command_long(
+                sysid, mav.MAV_CMD_NAV_TAKEOFF, -1.0, 0, 0, _NAN, _NAN, _NAN, home + altitude
+            )
+        return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude)
+
+    async def land(self, sysid: int) -> MAVLinkMessage | FlightMode:
+        """Land here (MAV_CMD_NAV_LAND; the LAND mode where the command is unsupported)."""
+        self.stop_setpoints([sysid])
+        try:
+            return await self.command_long(sysid, mav.MAV_CMD_NAV_LAND, 0, 0, 0, _NAN, 0, 0, 0)
+        except CommandError as exc:
+            if exc.result is not MavResult.UNSUPPORTED:
+                raise
+        return await self.set_mode(sysid, ModeIntent.LAND)
+
+    async def rtl(self, sysid: int) -> MAVLinkMessage | FlightMode:
+        """Return to launch (MAV_CMD_NAV_RETURN_TO_LAUNCH; the RTL mode where unsupported)."""
+        self.stop_setpoints([sysid])
+        try:
+            return await self.command_long(sysid, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+        except CommandError as exc:
+            if exc.result is not MavResult.UNSUPPORTED:
+                raise
+        return await self.set_mode(sysid, ModeIntent.RTL)
+
+    async def set_message_interval(
+        self, sysid: int, message: str | int, rate_hz: float | None
+    ) -> MAVLinkMessage:
+        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0 streams at that rate, 0 stops the
+        message, None restores the autopilot's default."""
+        msgid = message if isinstance(message, int) else _message_id(message)
+        if rate_hz is None:
+            interval = 0.0
+        elif rate_hz <= 0:
+            interval = -1.0
+        else:
+            interval = 1e6 / rate_hz
+        return await self.command_long(sysid, mav.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
+
+    def request_data_stream(self, sysid: int, stream_id: int, rate_hz: float) -> None:
+        """REQUEST_DATA_STREAM (the older way; no acknowledgement exists)."""
+        compid = int(self.table._compid[self.table.row_of(sysid)])
+        rate = max(0, min(0xFFFF, round(rate_hz)))
+        self._route(sysid).send(
+            mav.MAVLink_request_data_stream_message(
+                sysid & 0xFF, compid, stream_id, rate, 1 if rate else 0
+            )
+        )
+
+    # ---------------------------------------------------------------- parameters
+    def _bytewise(self, sysid: int) -> bool:
+        return self.autopilot(sysid) is Autopilot.PX4
+
+    async def _param_exchange(self, sysid: int, name: str, make: Callable[[], Any]) -> Any:
+        key = ("param", sysid, name)
+        timeout = self.config.command_timeout
+        attempts = self.config.command_retries + 1
+        async with self.expectations.lock(key):
+            for _ in range(attempts):
+                fut = self.expectations.expect(key)
+                try:
+                    self._route(sysid).send(make())
+                    done, _ = await asyncio.wait({fut}, timeout=timeout)
+                    if done:
+                        return fut.result()
+                finally:
+                    self.expectations.discard(key, fut)
+        raise ParamError(
+            sysid, name, f"no PARAM_VALUE after {attempts} attempt(s) of {timeout:g} s"
+        )
+
+    async def get_param(self, sysid: int, name: str) -> float | int:
+        """Read one parameter (PARAM_REQUEST_READ -> PARAM_VALUE)."""
+        compid = int(self.table._compid[self.table.row_of(sysid)])
+        msg = await self._param_exchange(
+            sysid,
+            name,
+            lambda: mav.MAVLink_param_request_read_message(sysid & 0xFF, compid, name.encode(), -1),
+        )
+        return decode_param_value(msg.param_value, msg.param_type, bytewise=self._bytewise(sysid))
+
+    async def set_param(
+        self, sysid: int, name: str, value: float, param_type: int | None = None
+    ) -> float | int:
+        """Write one parameter and check the vehicle's echo; returns the value it holds.
+
+        The type is the one the vehicle reported (read first when unknown). Raises
+        ParamError when no echo comes or the vehicle kept another value."""
+        if param_type is None:
+            param_type = self._param_types.get((sysid, name))
+            if param_type is None:
+                await self.get_param(sysid, name)
+                param_type = self._param_types[(sysid, name)]
+        bytewise = self._bytewise(sysid)
+        wire = encode_param_value(value, param_type, bytewise=bytewise)
+        compid = int(self.table._compid[self.table.row_of(sysid)])
+        msg = await self._param_exchange(
+            sysid,
+            name,
+            lambda: mav.MAVLink_param_set_message(
+                sysid & 0xFF, compid, name.encode(), wire, param_type
+            ),
+        )
+        got = decode_param_value(msg.param_value, msg.param_type, bytewise=bytewise)
+        want = decode_param_value(wire, param_type, bytewise=bytewise)
+        if isinstance(want, int) or isinstance(got, int):
+            same = int(got) == int(want)
+        else:
+            same = math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
+        if not same:
+            raise ParamError(sysid, name, f"vehicle kept {got!r}, not {value!r}")
+        return got
+
+    # ================================================================ setpoints
+    def send_setpoints(
+        self,
+        sysids: ArrayLike,
+        lat: ArrayLike,
+        lon: ArrayLike,
+        alt_rel: ArrayLike,
+        vel_enu: ArrayLike | None = None,
+    ) -> int:
+        """One SET_POSITION_TARGET_GLOBAL_INT per vehicle (MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        type_mask 0x0DC0): position (deg, deg, m above home) and velocity (n, 3) ENU m/s.
+
+        Returns the number sent. Raises UnknownVehicleError for a system id never heard and
+        ValueError for a non-finite setpoint (naming the vehicles). The last setpoint is
+        kept; the keep-alive resends it as a hold when the caller falls silent."""
+        ids = np.atleast_1d(np.asarray(sysids, dtype=np.int64))
+        n = ids.size
+        t = self.table
+        try:
+            rows = np.fromiter((t.rows[s] for s in ids.tolist()), dtype=np.intp, count=n)
+        except KeyError as exc:
+            raise UnknownVehicleError(int(exc.args[0])) from None
+        lat_a = np.broadcast_to(np.asarray(lat, dtype=np.float64), (n,))
+        lon_a = np.broadcast_to(np.asarray(lon, dtype=np.float64), (n,))
+        alt_a = np.broadcast_to(np.asarray(alt_rel, dtype=np.float64), (n,))
+        vel = np.zeros((n, 3)) if vel_enu is None else np.asarray(vel_enu, dtype=np.float64)
+        vel = np.broadcast_to(vel, (n, 3))
+        finite = np.isfinite(lat_a) & np.isfinite(lon_a) & np.isfinite(alt_a)
+        finite &= np.isfinite(vel).all(axis=1)
+        if not finite.all():
+            bad = ids[~finite].tolist()
+            raise ValueError(f"non-finite setpoint for vehicles {bad[:10]}")
+        lat_e7 = np.rint(lat_a * 1e7).astype(np.int32)
+        lon_e7 = np.rint(lon_a * 1e7).astype(np.int32)
+        return self._send_rows(rows, lat_e7, lon_e7, alt_a, vel, self._clock())
+
+    def send_setpoints_enu(
+        self, sysids: ArrayLike, pos_enu: ArrayLike, vel_enu: ArrayLike | None = None
+    ) -> int:
+        """The same with positions (n, 3) in the mission frame (x east, y north, z above home)."""
+        frame = self.table.frame
+        if frame is None:
+            raise LinkError("no mission origin yet: cannot turn ENU setpoints into lat/lon")
+        lat, lon, alt = frame.from_local(np.asarray(pos_enu, dtype=np.float64).reshape(-1, 3))
+        return self.send_setpoints(sysids, lat, lon, alt, vel_enu)
+
+    def hold_position(self, sysids: Iterable[int]) -> int:
+        """Stream a setpoint at each vehicle's present position with zero velocity."""
+        ids = [int(s) for s in sysids]
+        rows = self.table.rows_of(ids)
+        t = self.table
+        return self.send_setpoints(ids, t._lat[rows], t._lon[rows], t._alt_rel[rows], None)
+
+    def stop_setpoints(self, sysids: Iterable[int] | None = None) -> None:
+        """Stop the keep-alive for these vehicles (all by default)."""
+        t = self.table
+        if sysids is None:
+            t._sp_active[: len(t)] = False
+            return
+        for s in sysids:
+            r = t.rows.get(int(s))
+            if r is not None:
+                t._sp_active[r] = False
+
+    def _send_rows(self, rows, lat_e7, lon_e7, alt, vel_enu, now: float) -> int:
+        """Encode and send one setpoint per row (the codec lays out all frames at once)."""
+        t = self.table
+        rows = np.asarray(rows, dtype=np.intp)
+        routes = self.routes
+        peers = []
+        seqs = []
+        keep = []
+        for k, vid in enumerate(t._sysid[rows].tolist()):
+            peer = routes.get(vid)
+            if peer is None:
+                continue
+            peers.append(peer)
+            seqs.append(peer.seq)
+            peer.seq = (peer.seq + 1) & 0xFF
+            keep.append(k)
+        vel = np.asarray(vel_enu, dtype=np.float64)
+        sel = np.asarray(keep, dtype=np.intp)
+        r = rows[sel]
+        boot_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
+        by_codec: dict[int, list[int]] = {}
+        for k, peer in enumerate(peers):
+            by_codec.setdefault(id(peer.conn.codec), []).append(k)
+        for idx in by_codec.values():
+            ii = np.asarray(idx, dtype=np.intp)
+            codec = peers[idx[0]].conn.codec
+            frames = codec.encode_setpoints(
+                [seqs[k] for k in idx],
+                t._system_id[r[ii]],
+                t._compid[r[ii]],
+                boot_ms,
+                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+                TYPE_MASK_POS_VEL,
+                np.asarray(lat_e7)[sel[ii]],
+                np.asarray(lon_e7)[sel[ii]],
+                np.asarray(alt, dtype=np.float64)[sel[ii]],
+                vel[sel[ii], 1],  # north
+                vel[sel[ii], 0],  # east
+                -vel[sel[ii], 2],  # down
+            )
+            for k, fr in zip(idx, frames, strict=True):
+                p = peers[k]
+                p.conn.write(fr, p.addr)
+        t._sp_lat_e7[rows] = lat_e7
+        t._sp_lon_e7[rows] = lon_e7
+        t._sp_alt[rows] = alt
+        t._sp_time[rows] = now
+        t._sp_active[rows] = True
+        return len(peers)
+
+    # ================================================================ info
+    def link_stats(self) -> dict[str, int]:
+        """Totals of the link for the operator: frames, bytes, garbage, send errors."""
+        cs = list(self.codecs.values())
+        return {
+            "frames_in": sum(c.frames_in for c in cs),
+            "frames_out": sum(c.frames_out for c in cs),
+            "bad_frames": sum(c.bad_frames for c in cs),
+            "bad_bytes": sum(c.bad_bytes for c in cs),
+            "ignored_messages": self.ignored_messages,
+            "handler_errors": self.handler_errors,
+            "send_errors": sum(conn.send_errors for conn in self.connections),
+            "bytes_in": sum(conn.bytes_in for conn in self.connections),
+            "bytes_out": sum(conn.bytes_out for conn in self.connections),
+        }
+
+    def local_addresses(self) -> list[Any]:
+        """The bound address of each connection (to learn a udpin port opened as 0)."""
+        return [conn.local_address for conn in self.connections]
+
+
+def _message_id(name: str) -> int:
+    try:
+        return int(getattr(mav, f"MAVLINK_MSG_ID_{name.upper()}"))
+    except AttributeError:
+        raise ValueError(f"no MAVLink message named {name!r}") from None
+
+
+def _unstarted_clock() -> float:
+    raise RuntimeError("the ground station's clock starts with `async with GroundStation(...)`")

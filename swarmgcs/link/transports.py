@@ -1,0 +1,398 @@
+"""asyncio transports: UDP (udpin/udpout), TCP, serial (where pyserial is present).
+
+A connection turns bytes from the operating system into messages with the shared codec
+(datagrams one by one; streams through their own StreamParser) and hands them to the
+ground station's sink together with the ``Peer`` they came from. A peer is one far end
+(one address on a udpin port; the single far end of udpout, TCP and serial) and owns
+the sequence number of the frames we send it. Nothing here blocks, and nothing here
+knows what a message means.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import os
+import socket
+from collections.abc import Callable
+from typing import Any
+
+from .codec import Codec, MAVLinkMessage, StreamParser
+from .commands import LinkError
+from .urls import ConnectionURL, Scheme
+
+__all__ = [
+    "Connection",
+    "Peer",
+    "SerialConnection",
+    "TcpConnection",
+    "UdpConnection",
+    "open_connection",
+]
+
+Sink = Callable[["Peer", list[MAVLinkMessage]], None]
+"""Called with the peer and the messages of each datagram or stream chunk."""
+
+SOCKET_BUFFER_BYTES = 4 << 20
+"""Requested SO_RCVBUF / SO_SNDBUF (the kernel caps it at net.core.rmem_max/wmem_max)."""
+
+
+class Peer:
+    """One far end of a connection; what a vehicle's route points at."""
+
+    __slots__ = ("addr", "conn", "seq")
+
+    def __init__(self, conn: Connection, addr: Any) -> None:
+        self.conn = conn
+        self.addr = addr
+        self.seq = 0
+
+    def send(self, msg: MAVLinkMessage) -> None:
+        """Encode with this peer's next sequence number and send."""
+        conn = self.conn
+        conn.write(conn.codec.encode(msg, self.seq), self.addr)
+        self.seq = (self.seq + 1) & 0xFF
+
+    def send_frame(self, frame: bytes) -> None:
+        """Send an already encoded frame (e.g. one heartbeat to every peer)."""
+        self.conn.write(frame, self.addr)
+
+    def __repr__(self) -> str:
+        return f"Peer({self.conn.url}, {self.addr})"
+
+
+class Connection:
+    """Base of the transports. Counters are plain ints for the status display."""
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        self.url = url
+        self.codec = codec
+        self.sink = sink
+        self.network = 0
+        """The system id space this connection belongs to (vehicle id = network*256 + sysid)."""
+        self.taps: list[Callable[[bytes], None]] = []
+        """Called with every datagram (or stream chunk) in and every frame out (a tlog)."""
+        self.peers: dict[Any, Peer] = {}
+        self.bytes_in = 0
+        self.bytes_out = 0
+        self.packets_in = 0
+        self.send_errors = 0
+        self.last_error: BaseException | None = None
+        self.closed = False
+
+    @property
+    def needs_runner(self) -> bool:
+        """True when ``run()`` must run in a task (it keeps a stream reconnecting)."""
+        return False
+
+    async def open(self) -> None:
+        raise NotImplementedError
+
+    async def run(self) -> None:  # pragma: no cover - only stream transports override it
+        return None
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        self.closed = True
+
+    @property
+    def local_address(self) -> Any:
+        return None
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.url})"
+
+
+def _tune_socket(sock: socket.socket | None) -> None:
+    if sock is None:
+        return
+    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER_BYTES)
+
+
+class UdpConnection(Connection, asyncio.DatagramProtocol):
+    """``udpin`` binds and answers every sender; ``udpout`` sends to one address."""
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        super().__init__(url, codec, sink)
+        self._transport: asyncio.DatagramTransport | None = None
+        self._fixed_peer: Peer | None = None
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        family = socket.AF_INET6 if ":" in self.url.host else socket.AF_INET
+        try:
+            if self.url.scheme is Scheme.UDPIN:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: self, local_addr=(self.url.host, self.url.port), family=family
+                )
+            else:
+                transport, _ = await loop.create_datagram_endpoint(
+                    lambda: self, remote_addr=(self.url.host, self.url.port), family=family
+                )
+        except OSError as exc:
+            raise LinkError(f"{self.url}: cannot open UDP socket: {exc.strerror or exc}") from exc
+        self._transport = transport  # type: ignore[assignment]
+        _tune_socket(transport.get_extra_info("socket"))
+        if self.url.scheme is Scheme.UDPOUT:
+            self._fixed_peer = Peer(self, None)
+            self.peers[(self.url.host, self.url.port)] = self._fixed_peer
+
+    # asyncio.DatagramProtocol
+    def datagram_received(self, data: bytes, addr: Any) -> None:
+        self.bytes_in += len(data)
+        self.packets_in += 1
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+        peer = self._fixed_peer
+        if peer is None:
+            peer = self.peers.get(addr)
+            if peer is None:
+                peer = self.peers[addr] = Peer(self, addr)
+        msgs = self.codec.decode(data)
+        if msgs:
+            self.sink(peer, msgs)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable on udpout while the vehicle is away: count, carry on
+        self.send_errors += 1
+        self.last_error = exc
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._transport = None
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        t = self._transport
+        if t is None:
+            self.send_errors += 1
+            return
+        try:
+            t.sendto(data, addr)
+        except OSError as exc:
+            self.send_errors += 1
+            self.last_error = exc
+            return
+        self.bytes_out += len(data)
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+
+    def close(self) -> None:
+        super().close()
+        if self._transport is not None:
+            self._transport.close()
+            self._transport = None
+
+    @property
+    def local_address(self) -> Any:
+        t = self._transport
+        return t.get_extra_info("sockname") if t is not None else None
+
+
+class _StreamConnection(Connection):
+    """A byte stream with one peer; its partial frame lives in a StreamParser."""
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        super().__init__(url, codec, sink)
+        self._parser: StreamParser = codec.stream_parser()
+        self._peer = Peer(self, None)
+        self.peers[None] = self._peer
+        self.connected = asyncio.Event()
+
+    def _feed(self, data: bytes) -> None:
+        self.bytes_in += len(data)
+        self.packets_in += 1
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+        msgs = self._parser.feed(data)
+        if msgs:
+            self.sink(self._peer, msgs)
+
+    def _reset_parser(self) -> None:
+        self._parser = self.codec.stream_parser()
+
+
+class TcpConnection(_StreamConnection, asyncio.Protocol):
+    """``tcp:HOST:PORT``: a client that reconnects (1 s, 2 s, ... up to 5 s apart)."""
+
+    retry_min = 1.0
+    retry_max = 5.0
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        super().__init__(url, codec, sink)
+        self._transport: asyncio.Transport | None = None
+        self._lost = asyncio.Event()
+        self.connects = 0
+        """Connections made so far (reconnections included)."""
+
+    @property
+    def needs_runner(self) -> bool:
+        return True
+
+    async def _connect(self) -> None:
+        loop = asyncio.get_running_loop()
+        self._lost.clear()
+        await loop.create_connection(lambda: self, self.url.host, self.url.port)
+
+    async def open(self) -> None:
+        # A vehicle that is not up yet is not an error: run() keeps trying.
+        with contextlib.suppress(OSError):
+            await self._connect()
+
+    async def run(self) -> None:
+        delay = self.retry_min
+        while not self.closed:
+            if self._transport is None:
+                try:
+                    await self._connect()
+                    delay = self.retry_min
+                except OSError as exc:
+                    self.last_error = exc
+                    await asyncio.sleep(delay)
+                    delay = min(self.retry_max, 2 * delay)
+                    continue
+            await self._lost.wait()
+
+    # asyncio.Protocol
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self._transport = transport  # type: ignore[assignment]
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._reset_parser()
+        self.connects += 1
+        self.connected.set()
+
+    def data_received(self, data: bytes) -> None:
+        self._feed(data)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._transport = None
+        self.last_error = exc
+        self.connected.clear()
+        self._lost.set()
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        t = self._transport
+        if t is None or t.is_closing():
+            self.send_errors += 1
+            return
+        t.write(data)
+        self.bytes_out += len(data)
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+
+    def close(self) -> None:
+        super().close()
+        if self._transport is not None:
+            self._transport.close()
+        self._lost.set()
+
+    @property
+    def local_address(self) -> Any:
+        t = self._transport
+        return t.get_extra_info("sockname") if t is not None else None
+
+
+class SerialConnection(_StreamConnection):
+    """A serial device through pyserial, read with the loop's reader callback (POSIX)."""
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        super().__init__(url, codec, sink)
+        self._serial: Any = None
+        self._fd: int | None = None
+        self._pending = bytearray()
+
+    async def open(self) -> None:
+        try:
+            import serial  # type: ignore[import-not-found,import-untyped]
+        except ImportError as exc:
+            raise LinkError(f"{self.url}: serial links need pyserial") from exc
+        try:
+            self._serial = serial.Serial(
+                self.url.device, self.url.baud, timeout=0, write_timeout=0, exclusive=True
+            )
+        except (OSError, serial.SerialException) as exc:
+            raise LinkError(f"{self.url}: cannot open serial device: {exc}") from exc
+        self._fd = self._serial.fileno()
+        os.set_blocking(self._fd, False)
+        asyncio.get_running_loop().add_reader(self._fd, self._readable)
+        self.connected.set()
+
+    def _readable(self) -> None:
+        try:
+            data = os.read(self._fd, 4096)  # type: ignore[arg-type]
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self.last_error = exc
+            self.close()
+            return
+        if data:
+            self._feed(data)
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+        self._write(data)
+
+    def _write(self, data: bytes) -> None:
+        if self._fd is None:
+            self.send_errors += 1
+            return
+        buf = self._pending + data if self._pending else data
+        try:
+            n = os.write(self._fd, buf)
+        except BlockingIOError:
+            n = 0
+        except OSError as exc:
+            self.send_errors += 1
+            self.last_error = exc
+            return
+        self.bytes_out += n
+        rest = buf[n:]
+        if len(rest) > 4096:  # the radio cannot keep up: drop the oldest, count it
+            self.send_errors += 1
+            rest = rest[-4096:]
+        self._pending = bytearray(rest)
+        if self._pending:
+            loop = asyncio.get_running_loop()
+            loop.add_writer(self._fd, self._flush)
+
+    def _flush(self) -> None:
+        loop = asyncio.get_running_loop()
+        if self._fd is None:
+            return
+        loop.remove_writer(self._fd)
+        if self._pending:
+            data, self._pending = bytes(self._pending), bytearray()
+            self._write(data)
+
+    def close(self) -> None:
+        super().close()
+        if self._fd is not None:
+            loop = asyncio.get_running_loop()
+            loop.remove_reader(self._fd)
+            loop.remove_writer(self._fd)
+            self._fd = None
+        if self._serial is not None:
+            with contextlib.suppress(Exception):
+                self._serial.close()
+            self._serial = None
+
+
+def open_connection(url: ConnectionURL, codec: Codec, sink: Sink) -> Connection:
+    """The transport for a parsed connection string (not yet opened)."""
+    if url.scheme in (Scheme.UDPIN, Scheme.UDPOUT):
+        return UdpConnection(url, codec, sink)
+    if url.scheme is Scheme.TCP:
+        return TcpConnection(url, codec, sink)
+    return SerialConnection(url, codec, sink)

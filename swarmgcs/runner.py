@@ -1,0 +1,544 @@
+"""Mission stages as a state machine, and the tick loop at T.
+
+The runner reads the ground station's vehicle table, runs the formation law for
+every vehicle once per sampling period, and streams the setpoints back through
+the ground station. It never blocks on I/O in the tick: the setpoints are
+datagrams, the log is a queue, progress is one short line a second.
+
+Stages (mission.stages): take-off (GUIDED, arm, NAV_TAKEOFF, all together, then
+hold), formation stages (assign from the current positions, run the law until the
+RMS error stays under the tolerance for the hold time), then land (or RTL) and
+wait until every vehicle has disarmed.
+
+Operator commands (Ctrl-C, SIGTERM, the TUI) all arrive through
+:meth:`Runner.request` as a :class:`Request`; the tick loop acts on them at its
+next tick. Whatever ends a mission early, every airborne vehicle is first held
+(a setpoint at its present position) and then landed or sent home, and the
+operator is told.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import enum
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, TextIO
+
+import numpy as np
+
+from swarmgcs import assignment, control, formations
+from swarmgcs.flightlog import FlightLog
+from swarmgcs.link.gcs import FleetError, GroundStation
+from swarmgcs.link.modes import ModeIntent
+from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
+
+HOLD_BEFORE_LAND_S = 1.0
+"""s (simulated): how long an interrupted swarm is held before it is landed."""
+TAKEOFF_BAND_M = 0.5
+"""m: a vehicle has taken off when it is this close to the take-off altitude."""
+
+
+class Command(enum.Enum):
+    """What an operator can ask of a running mission (CLI signals and the TUI alike)."""
+
+    PAUSE = "pause"
+    """Hold every vehicle where it is; the stage's clock stops."""
+    RESUME = "resume"
+    SKIP = "skip"
+    """End the current stage and go on to the next."""
+    LAND_ALL = "land all"
+    RTL_ALL = "rtl all"
+    LAND = "land"
+    """Land the selected vehicles; the others fly on without them."""
+    RTL = "rtl"
+    DISARM = "disarm"
+    """Disarm the selected vehicles: only on the ground, unless forced."""
+    INTERRUPT = "interrupt"
+    """Ctrl-C / SIGTERM: hold, then land (or RTL) as the mission's safety.end says."""
+
+
+@dataclass(frozen=True)
+class Request:
+    command: Command
+    sysids: tuple[int, ...] = ()
+    force: bool = False
+
+
+class MissionAbort(Exception):  # noqa: N818 - an outcome, not an error
+    """The mission stops early; ``how`` is "land" or "rtl"."""
+
+    def __init__(self, reason: str, how: str) -> None:
+        super().__init__(reason)
+        self.reason = reason
+        self.how = how
+
+
+@dataclass
+class StageResult:
+    name: str
+    kind: str
+    completed: bool = False
+    settle_s: float | None = None
+    final_rms_m: float | None = None
+    max_overshoot_m: float | None = None
+    duration_s: float = 0.0
+    note: str = ""
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "completed": self.completed,
+            "settle_s": self.settle_s,
+            "final_rms_m": self.final_rms_m,
+            "max_overshoot_m": self.max_overshoot_m,
+            "duration_s": round(self.duration_s, 3),
+            "note": self.note,
+        }
+
+
+@dataclass
+class Status:
+    """What the operator sees: a snapshot the TUI and the progress line read."""
+
+    stage: str = "connect"
+    stage_index: int = -1
+    elapsed_s: float = 0.0
+    rms_error_m: float = math.nan
+    max_error_m: float = math.nan
+    min_separation_m: float = math.nan
+    vehicles: int = 0
+    lost: int = 0
+    paused: bool = False
+    ticks: int = 0
+    overruns: int = 0
+    goals: np.ndarray | None = None
+    """(N, 3) m ENU: each vehicle's assigned goal in the current stage (NaN: none)."""
+    starts: np.ndarray | None = None
+
+
+@dataclass
+class Runner:
+    """Flies one mission through a connected GroundStation."""
+
+    mission: Mission
+    gcs: GroundStation
+    sysids: list[int]
+    log: FlightLog | None = None
+    speedup: float = 1.0
+    out: TextIO = field(default=sys.stdout)
+    on_event: Callable[[str, dict[str, Any]], None] | None = None
+    status: Status = field(default_factory=Status)
+    results: list[StageResult] = field(default_factory=list)
+    min_separation_m: float = math.inf
+
+    def __post_init__(self) -> None:
+        self.law = self.mission.law
+        self.period_wall = self.law.T / self.speedup
+        self._requests: asyncio.Queue[Request] = asyncio.Queue()
+        self._t0 = time.monotonic()
+        self._last_progress = 0.0
+        self.status.vehicles = len(self.sysids)
+        self.rows = self.gcs.table.rows_of(self.sysids)
+        self.landed_ids: set[int] = set()
+        """Vehicles the operator took out of the mission (landed or RTL on request)."""
+
+    # ---- time and events -------------------------------------------------------------
+    def now(self) -> float:
+        """s of mission time (simulated time when the SITL runs faster than the wall)."""
+        return (time.monotonic() - self._t0) * self.speedup
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds / self.speedup)
+
+    def emit(self, kind: str, text: str = "", **fields: Any) -> None:
+        """A runner event: to the log, to the TUI (on_event) and, for people, the terminal."""
+        fields = {"mission_t": round(self.now(), 2), **fields}
+        if self.log is not None:
+            self.log.event(kind, text=text, **fields)
+        if self.on_event is not None:
+            self.on_event(kind, {"text": text, **fields})
+        if text:
+            print(f"[{self.now():7.1f} s] {text}", file=self.out, flush=True)
+
+    def request(self, req: Request) -> None:
+        """Queue an operator command (safe from signal handlers and other tasks)."""
+        self._requests.put_nowait(req)
+
+    # ---- the vehicle table -------------------------------------------------------------
+    def positions(self) -> np.ndarray:
+        return self.gcs.table.positions_enu()[self.rows]
+
+    def velocities(self) -> np.ndarray:
+        return self.gcs.table.velocities_enu[self.rows]
+
+    def lost_mask(self) -> np.ndarray:
+        return np.asarray(self.gcs.table.lost[self.rows], dtype=bool)
+
+    def in_mission(self) -> np.ndarray:
+        """(N,) bool: vehicles still flown by the law (not lost, not taken out)."""
+        out = ~self.lost_mask()
+        if self.landed_ids:
+            out &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids))
+        return out
+
+    def hold_all(self, mask: np.ndarray | None = None) -> None:
+        ids = np.asarray(self.sysids)
+        keep = self.in_mission() if mask is None else mask
+        if keep.any():
+            self.gcs.hold_position(ids[keep].tolist())
+
+    # ---- the mission -----------------------------------------------------------------
+    async def run(self) -> dict[str, Any]:
+        """Fly every stage; on any early end, hold then land. Returns the summary."""
+        result = "ok"
+        try:
+            for index, stage in enumerate(self.mission.stages):
+                self.status.stage_index = index
+                self.status.stage = stage.name
+                self.emit(
+                    "stage",
+                    f"stage {index + 1}/{len(self.mission.stages)}: {stage.name}",
+                    index=index,
+                    name=stage.name,
+                    stage_kind=stage.kind,
+                )
+                if isinstance(stage, TakeoffStage):
+                    res = await self._takeoff(stage)
+                elif isinstance(stage, FormationStage):
+                    res = await self._formation(index, stage)
+                else:
+                    res = await self._land(stage)
+                self.results.append(res)
+                self.emit(
+                    "stage_end",
+                    f"{stage.name}: {'done' if res.completed else res.note}",
+                    result=res.as_dict(),
+                )
+                if not res.completed and not isinstance(stage, LandStage):
+                    policy = self.mission.safety.on_timeout
+                    if policy != "continue":
+                        raise MissionAbort(f"stage '{stage.name}' {res.note}", policy)
+        except MissionAbort as abort:
+            result = abort.reason
+            self.emit(
+                "abort",
+                f"mission ends early: {abort.reason}; {abort.how} all",
+                reason=abort.reason,
+                how=abort.how,
+            )
+            await self._bring_down(abort.how)
+        except (FleetError, TimeoutError) as exc:
+            result = str(exc)
+            self.emit("abort", f"mission ends early: {exc}; land all", reason=str(exc))
+            await self._bring_down(self.mission.safety.end)
+        landed = self._landed_count()
+        all_done = len(self.results) == len(self.mission.stages) and all(
+            r.completed for r in self.results
+        )
+        if result == "ok" and not all_done:
+            result = "stages incomplete"
+        if result == "ok" and landed < len(self.sysids):
+            result = f"{len(self.sysids) - landed} vehicles not landed"
+        return {
+            "result": result,
+            "mission": self.mission.name,
+            "vehicles": len(self.sysids),
+            "landed": landed,
+            "min_separation_m": None
+            if math.isinf(self.min_separation_m)
+            else round(self.min_separation_m, 3),
+            "ticks": self.status.ticks,
+            "overruns": self.status.overruns,
+            "period_s": self.law.T,
+            "stages": [r.as_dict() for r in self.results],
+        }
+
+    def _landed_count(self) -> int:
+        t = self.gcs.table
+        armed = np.asarray(t.armed[self.rows], dtype=bool)
+        return int((~armed & ~self.lost_mask()).sum())
+
+    # ---- operator requests handled between ticks -----------------------------------
+    async def _handle_requests(self) -> str | None:
+        """Act on queued requests; returns "skip" when the stage should end."""
+        outcome = None
+        while not self._requests.empty():
+            req = self._requests.get_nowait()
+            c = req.command
+            if c is Command.INTERRUPT:
+                raise MissionAbort("interrupted by the operator", self.mission.safety.end)
+            if c is Command.LAND_ALL:
+                raise MissionAbort("operator: land all", "land")
+            if c is Command.RTL_ALL:
+                raise MissionAbort("operator: RTL all", "rtl")
+            if c is Command.PAUSE and not self.status.paused:
+                self.status.paused = True
+                self._pause_hold = self.positions().copy()
+                self.emit("pause", "paused: holding every vehicle")
+            elif c is Command.RESUME and self.status.paused:
+                self.status.paused = False
+                self.emit("resume", "resumed")
+            elif c is Command.SKIP:
+                outcome = "skip"
+            elif c in (Command.LAND, Command.RTL):
+                ids = [s for s in req.sysids if s in self.sysids]
+                self.landed_ids.update(ids)
+                fleet = self.gcs.fleet.land if c is Command.LAND else self.gcs.fleet.rtl
+                self.gcs.stop_setpoints(ids)
+                res = await fleet(ids, check=False)
+                self.emit(
+                    "vehicles_out",
+                    f"{c.value} vehicles {ids}: {len(res.succeeded)} ok, failed {res.failed}",
+                    sysids=ids,
+                )
+            elif c is Command.DISARM:
+                res = await self.gcs.fleet.disarm(list(req.sysids), force=req.force, check=False)
+                self.emit(
+                    "disarm",
+                    f"disarm {list(req.sysids)}: ok {res.succeeded}, "
+                    f"failed {[f'{s}: {res.errors[s]}' for s in res.failed]}",
+                )
+        return outcome
+
+    # ---- stages --------------------------------------------------------------------------
+    async def _takeoff(self, stage: TakeoffStage) -> StageResult:
+        res = StageResult(stage.name, stage.kind)
+        start = self.now()
+        fleet = self.gcs.fleet
+        ids = list(self.sysids)
+        await fleet.set_mode(ModeIntent.GUIDED, ids)
+        self.emit("guided", f"{len(ids)} vehicles in GUIDED")
+        await fleet.arm(ids)
+        self.emit("armed", f"{len(ids)} vehicles armed")
+        await fleet.takeoff(stage.altitude, ids)
+        self.emit("takeoff", f"taking off to {stage.altitude:g} m")
+        while True:
+            await self._handle_requests()
+            z = self.positions()[:, 2]
+            up = np.abs(z - stage.altitude) < TAKEOFF_BAND_M
+            self._record_tick(self.positions(), None)
+            if up.all():
+                res.completed = True
+                break
+            if self.now() - start > stage.timeout:
+                res.note = f"timed out: {int((~up).sum())} vehicles not at {stage.altitude:g} m"
+                break
+            self._progress()
+            await self.sleep(self.law.T)
+        res.settle_s = round(self.now() - start, 2)
+        res.duration_s = self.now() - start
+        self.hold_all()
+        return res
+
+    async def _formation(self, index: int, stage: FormationStage) -> StageResult:
+        res = StageResult(stage.name, stage.kind)
+        spec = stage.spec(self.mission.path.parent)
+        law = self.law
+        members, goals_of, starts = self._assign(spec, self.in_mission())
+        start = self.now()
+        paused_s = 0.0
+        below_since: float | None = None
+        overshoot = 0.0
+        rms = math.nan
+        ids = np.asarray(self.sysids)
+        period = self.period_wall
+        deadline = time.monotonic()
+        while True:
+            if await self._handle_requests() == "skip":
+                res.note = "skipped by the operator"
+                break
+            active = self.in_mission()
+            if not np.array_equal(active, members):
+                gone = ids[members & ~active].tolist()
+                if gone and self.mission.safety.on_lost != "continue":
+                    raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
+                self.emit(
+                    "reassign",
+                    f"vehicles {gone} lost or out: re-assigning the other {int(active.sum())}",
+                    lost=gone,
+                )
+                members, goals_of, starts = self._assign(spec, active)
+            p = self.positions()
+            v = self.velocities()
+            t = self.now()
+            if self.status.paused:
+                paused_s += period * self.speedup
+                p_d, v_d = self._pause_hold, np.zeros_like(p)
+            else:
+                u = control.formation_velocity(p, v, goals_of, law, members=members)
+                p_d, v_d = control.setpoints(p, u, law.T)
+            send = members & np.isfinite(p_d).all(axis=1)
+            if send.any():
+                self.gcs.send_setpoints_enu(ids[send], p_d[send], v_d[send])
+            rms = control.rms_formation_error(p, goals_of, members)
+            err = np.linalg.norm(p - goals_of, axis=1)
+            max_err = float(np.nanmax(np.where(members, err, np.nan))) if members.any() else 0.0
+            overshoot = max(overshoot, _overshoot(p, starts, goals_of, members))
+            self._record_tick(p, goals_of, rms=rms, max_err=max_err, sp=(p_d, v_d), v=v)
+            elapsed = t - start - paused_s
+            if rms < stage.tolerance:
+                below_since = t if below_since is None else below_since
+                if t - below_since >= stage.hold:
+                    res.completed = True
+                    res.settle_s = round(below_since - start - paused_s, 2)
+                    break
+            else:
+                below_since = None
+            if elapsed > stage.timeout:
+                res.note = f"timed out after {stage.timeout:g} s at RMS error {rms:.2f} m"
+                break
+            self._progress()
+            deadline = await self._wait_tick(deadline, period)
+        res.final_rms_m = round(rms, 3)
+        res.max_overshoot_m = round(overshoot, 3)
+        res.duration_s = self.now() - start
+        self.hold_all()
+        return res
+
+    def _assign(self, spec: formations.FormationSpec, active: np.ndarray):
+        """Assign the active vehicles to the formation's goals from where they are now."""
+        p = self.positions()
+        n = len(self.sysids)
+        goals_of = np.full((n, 3), np.nan)
+        members = np.zeros(n, dtype=bool)
+        rows = np.flatnonzero(active)
+        if rows.size == 0:
+            raise MissionAbort("no vehicle left to fly", self.mission.safety.end)
+        goals = formations.goals(spec, int(rows.size), safety_radius_m=self.law.r_s)
+        a = assignment.assign(p[rows], goals, cost=self.mission.control.cost)
+        have = a.assigned
+        goals_of[rows[have]] = goals[a.goal_of_vehicle[have]]
+        members[rows[have]] = True
+        starts = p.copy()
+        self.status.goals = goals_of
+        self.status.starts = starts
+        closest = a.closest_approach_m
+        self.emit(
+            "assign",
+            f"assigned {int(have.sum())} vehicles to '{spec.shape}' "
+            f"(closest straight-line approach {closest:.2f} m)",
+            closest_approach_m=closest,
+            goal_of_vehicle=a.goal_of_vehicle.tolist(),
+        )
+        if closest < self.mission.safety.abort_separation:
+            self.emit(
+                "warning",
+                f"the planned paths pass {closest:.2f} m apart, under the "
+                f"abort separation {self.mission.safety.abort_separation:g} m; "
+                "repulsion must open them",
+            )
+        return members, goals_of, starts
+
+    async def _wait_tick(self, deadline: float, period: float) -> float:
+        """Sleep to the next absolute deadline; count the ticks missed (overruns)."""
+        deadline += period
+        now = time.monotonic()
+        if now > deadline:
+            missed = int((now - deadline) // period) + 1
+            self.status.overruns += missed
+            deadline += missed * period
+        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+        return deadline
+
+    async def _land(self, stage: LandStage) -> StageResult:
+        res = StageResult(stage.name, stage.kind)
+        start = self.now()
+        how = "rtl" if stage.kind == "rtl" else "land"
+        ok = await self._bring_down(how, timeout=stage.timeout)
+        res.completed = ok
+        res.duration_s = self.now() - start
+        res.settle_s = round(res.duration_s, 2)
+        if not ok:
+            res.note = f"timed out: {len(self.sysids) - self._landed_count()} still armed"
+        return res
+
+    async def _bring_down(self, how: str, timeout: float = 180.0) -> bool:
+        """Hold every airborne vehicle briefly, then land or RTL all; wait until disarmed."""
+        ids = [s for s in self.sysids if s not in self.landed_ids]
+        self.hold_all()
+        await self.sleep(HOLD_BEFORE_LAND_S)
+        self.gcs.stop_setpoints(ids)
+        fleet = self.gcs.fleet.land if how == "land" else self.gcs.fleet.rtl
+        res = await fleet(ids, check=False)
+        if res.failed:
+            self.emit(
+                "warning",
+                f"{how} refused or unanswered by {res.failed}: "
+                + "; ".join(f"{s}: {res.errors[s]}" for s in res.failed[:5]),
+                failed=res.failed,
+            )
+        self.emit("descend", f"{how} sent to {len(res.succeeded)} vehicles")
+        start = self.now()
+        while self.now() - start < timeout:
+            self._record_tick(self.positions(), None)
+            if self._landed_count() == len(self.sysids) - int(self.lost_mask().sum()):
+                self.emit("landed", f"all {self._landed_count()} vehicles landed and disarmed")
+                return True
+            self._progress()
+            await self.sleep(0.5)
+        return False
+
+    # ---- metrics, log, progress ----------------------------------------------------------
+    def _record_tick(self, p, goals, *, rms=math.nan, max_err=math.nan, sp=None, v=None) -> None:
+        live = self.in_mission() & np.isfinite(p).all(axis=1)
+        airborne = live & (p[:, 2] > 1.0)
+        sep = control.min_separation(p[airborne]) if airborne.sum() >= 2 else math.inf
+        if math.isfinite(sep):
+            self.min_separation_m = min(self.min_separation_m, sep)
+            if sep < self.mission.safety.abort_separation and goals is not None:
+                raise MissionAbort(f"two vehicles {sep:.2f} m apart", self.mission.safety.end)
+        s = self.status
+        s.ticks += 1
+        s.elapsed_s = self.now()
+        s.rms_error_m, s.max_error_m = rms, max_err
+        s.min_separation_m = sep
+        s.lost = int(self.lost_mask().sum())
+        if self.log is not None:
+            blocks = {"position": p}
+            if v is not None:
+                blocks["velocity"] = v
+            if goals is not None:
+                blocks["goal"] = goals
+            if sp is not None:
+                blocks["setpoint_position"], blocks["setpoint_velocity"] = sp
+            self.log.tick(
+                self.now(),
+                s.stage_index,
+                rms,
+                max_err,
+                sep if math.isfinite(sep) else math.nan,
+                **blocks,
+            )
+
+    def _progress(self) -> None:
+        wall = time.monotonic()
+        if wall - self._last_progress < 1.0:
+            return
+        self._last_progress = wall
+        s = self.status
+        print(
+            f"[{s.elapsed_s:7.1f} s] {s.stage:<10} RMS {s.rms_error_m:6.2f} m  max "
+            f"{s.max_error_m:6.2f} m  min sep {s.min_separation_m:6.2f} m  vehicles "
+            f"{s.vehicles - s.lost}/{s.vehicles}" + ("  PAUSED" if s.paused else ""),
+            file=self.out,
+            flush=True,
+        )
+
+
+def _overshoot(p: np.ndarray, starts: np.ndarray, goals: np.ndarray, members: np.ndarray) -> float:
+    """m: how far any vehicle has gone past its goal along its start -> goal direction."""
+    if not members.any():
+        return 0.0
+    d = goals[members] - starts[members]
+    length = np.linalg.norm(d, axis=1)
+    moving = length > 1e-6
+    if not moving.any():
+        return 0.0
+    unit = d[moving] / length[moving, None]
+    past = ((p[members][moving] - goals[members][moving]) * unit).sum(axis=1)
+    return float(max(0.0, past.max()))

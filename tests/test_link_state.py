@@ -1,0 +1,118 @@
+"""The array-backed vehicle state table."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from swarmgcs.geo import MissionFrame
+from swarmgcs.link.state import TRACKED_MESSAGES, VehicleTable
+
+FRAME = MissionFrame(47.397742, 8.545594, 488.0)
+
+
+def test_rows_grow_and_stay_stable():
+    t = VehicleTable(FRAME, capacity=2)
+    rows = [t.add(s) for s in (10, 3, 250, 7, 9)]
+    assert rows == [0, 1, 2, 3, 4] and len(t) == 5
+    assert t.add(3) == 1  # known vehicle keeps its row
+    assert t.sysids.tolist() == [10, 3, 250, 7, 9]
+    assert t.rows_of([7, 10]).tolist() == [3, 0]
+    t._lat[4] = 47.0
+    for s in range(100, 140):
+        t.add(s)  # several doublings
+    assert t.lat[4] == 47.0 and len(t.lat) == 45
+    assert np.isnan(t.lat[5])
+    with pytest.raises(KeyError, match="system id 99"):
+        t.row_of(99)
+
+
+def test_positions_enu_vectorised_and_cached():
+    t = VehicleTable(FRAME)
+    lat = 47.397742 + np.linspace(0, 0.01, 50)
+    lon = 8.545594 + np.linspace(0, 0.02, 50)
+    for i in range(50):
+        r = t.add(i + 1)
+        t._lat[r], t._lon[r], t._alt_rel[r] = lat[i], lon[i], float(i)
+    t.position_version += 1
+    xyz = t.positions_enu()
+    assert xyz.shape == (50, 3)
+    np.testing.assert_allclose(xyz, FRAME.to_local(lat, lon, np.arange(50.0)), atol=1e-9)
+    assert t.positions_enu() is xyz  # nothing moved: the same array
+    t._alt_rel[0] = 3.0
+    t.position_version += 1
+    assert t.positions_enu()[0, 2] == 3.0
+    with pytest.raises(ValueError):
+        xyz[0, 0] = 1.0  # read-only for the law
+
+
+def test_no_frame_means_no_enu():
+    t = VehicleTable()
+    t.add(1)
+    with pytest.raises(RuntimeError, match="mission frame"):
+        t.positions_enu()
+    assert np.isnan(t.state(1).position_enu[0])
+
+
+def test_rates_and_packet_loss():
+    t = VehicleTable(FRAME)
+    r = t.add(5)
+    k = TRACKED_MESSAGES.index("GLOBAL_POSITION_INT")
+    t.update_rates(0.0)
+    t._counts[r, k] = 10
+    t.update_rates(1.0)
+    assert t.rates[r, k] == 10.0  # first measurement taken as is
+    t._counts[r, k] = 30
+    t.update_rates(2.0)
+    assert t.rates[r, k] == pytest.approx(15.0)  # smoothed toward 20
+    t._packets_received[r], t._packets_lost[r] = 90, 10
+    assert t.packet_loss[r] == pytest.approx(0.1)
+    s = t.state(5)
+    assert s.packet_loss == pytest.approx(0.1) and s.rates["GLOBAL_POSITION_INT"] == 15.0
+    assert s.mode is None and s.mode_label == "?"
+
+
+def test_dispatch_learns_many_vehicles_from_one_batch_without_sockets():
+    """The inbound path alone: 250 heartbeats and positions per network in one call (the
+    table grows from 32 rows mid-batch), two networks reusing system ids 1-250, a gimbal
+    component and a sender never heard in a heartbeat."""
+    from types import SimpleNamespace
+
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from swarmgcs.link import GroundStation
+    from swarmgcs.link.codec import Codec
+
+    gcs = GroundStation(origin=FRAME)
+    gcs._clock = lambda: 100.0
+    gcs._spawn = lambda coro: coro.close()  # no event loop here: no stream requests
+    for net in (0, 1):
+        frames = b""
+        for s in range(1, 251):
+            v = Codec(system_id=s, component_id=1)
+            frames += v.encode(mav.MAVLink_heartbeat_message(2, 3, 0x81, 4, 4, 3))
+            frames += v.encode(
+                mav.MAVLink_global_position_int_message(
+                    1, 473977420 + s, 85455940, 0, s * 10 + net, 0, 0, 0, 0
+                )
+            )
+        gimbal = Codec(system_id=5, component_id=154)
+        frames += gimbal.encode(mav.MAVLink_heartbeat_message(26, 8, 0, 0, 4, 3))
+        stranger = Codec(system_id=252, component_id=1)
+        frames += stranger.encode(
+            mav.MAVLink_sys_status_message(0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        )
+        peer = SimpleNamespace(conn=SimpleNamespace(network=net, url=f"mem{net}"))
+        gcs._on_messages(peer, gcs._codec_of(net).decode(frames))  # type: ignore[arg-type]
+    t = gcs.table
+    assert len(t) == 500 and gcs.handler_errors == 0
+    assert gcs.ignored_messages == 4  # per network: the gimbal, and 252 (never a heartbeat)
+    ids = list(range(1, 251)) + [256 + s for s in range(1, 251)]
+    assert t.sysids.tolist() == ids
+    assert t.network.tolist() == [0] * 250 + [1] * 250
+    assert t.system_id.tolist() == list(range(1, 251)) * 2
+    want = [s * 0.01 for s in range(1, 251)] + [s * 0.01 + 0.001 for s in range(1, 251)]
+    np.testing.assert_allclose(t.alt_rel, want, atol=1e-12)
+    assert (t.last_heard == 100.0).all() and t.armed.all()
+    assert all(m is not None and m.name == "GUIDED" for m in t.mode)
+    assert gcs.state(256 + 7).system_id == 7 and gcs.state(256 + 7).network == 1
