@@ -21,7 +21,7 @@ from pathlib import Path
 from swarmgcs import mission as mission_mod
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.link.gcs import GroundStation
-from swarmgcs.link.urls import parse_urls
+from swarmgcs.link.urls import Scheme, parse_urls
 from swarmgcs.runner import Command, Request, Runner
 
 PROG = "swarmgcs fly"
@@ -187,6 +187,15 @@ async def _fly(args: argparse.Namespace) -> int:
             sitl.stop()
 
 
+def _one_vehicle_each(urls: str) -> int | None:
+    """Vehicles to wait for: one per udpout/tcp connection; None (wait and see) when a
+    shared port or a radio may carry any number."""
+    parsed = parse_urls(urls)
+    if all(u.scheme in (Scheme.UDPOUT, Scheme.TCP) for u in parsed):
+        return len(parsed)
+    return None
+
+
 async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
     gcs = GroundStation(
@@ -205,7 +214,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     )
     interrupted = False
     async with gcs:
-        expected = m.sitl.count if sitl is not None else None
+        expected = m.sitl.count if sitl is not None else _one_vehicle_each(urls)
         try:
             ids = await gcs.wait_ready(count=expected, timeout=30.0, min_fix=3)
         except TimeoutError as exc:
@@ -226,8 +235,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
             stage_names=[s.name for s in m.stages],
             stage_kinds=[s.kind for s in m.stages],
         )
-        if hasattr(gcs, "add_tap"):
-            gcs.add_tap(log.tlog)
+        gcs.add_tap(log.tlog)
         runner = Runner(m, gcs, ids, log=log, speedup=speedup)
         loop = asyncio.get_running_loop()
 
