@@ -109,7 +109,10 @@ class FlightLog:
         self._queue.put(("record", row.tobytes()))
 
     def tlog(self, data: bytes, t: float | None = None) -> None:
-        """One raw MAVLink datagram (either direction), stamped with wall time in us."""
+        """One raw MAVLink datagram (either direction), stamped with wall time in us.
+
+        A datagram may carry several frames; the writer thread gives each frame its
+        own timestamp, as the .tlog format (one frame per record) requires."""
         stamp = int((self.clock() if t is None else t) * 1e6)
         self._queue.put(("tlog", struct.pack(">Q", stamp) + bytes(data)))
 
@@ -129,6 +132,8 @@ class FlightLog:
             if item is None:
                 break
             name, data = item
+            if name == "tlog":
+                data = _one_record_per_frame(data)
             if name:
                 self._files[name].write(data)
             if time.monotonic() - last_flush >= FLUSH_S:
@@ -156,6 +161,36 @@ class FlightLog:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def _frame_lengths(data: bytes) -> list[int] | None:
+    """Lengths of the MAVLink 1/2 frames that make up ``data``; None if it is not whole frames."""
+    out, at = [], 0
+    while at < len(data):
+        if data[at] == 0xFD and at + 3 <= len(data):
+            size = 12 + data[at + 1] + (13 if data[at + 2] & 0x01 else 0)
+        elif data[at] == 0xFE and at + 2 <= len(data):
+            size = 8 + data[at + 1]
+        else:
+            return None
+        if at + size > len(data):
+            return None
+        out.append(size)
+        at += size
+    return out
+
+
+def _one_record_per_frame(record: bytes) -> bytes:
+    """[stamp][frame][frame]... -> [stamp][frame][stamp][frame]...; other bytes as they are."""
+    stamp, data = record[:8], record[8:]
+    sizes = _frame_lengths(data)
+    if sizes is None or len(sizes) <= 1:
+        return record
+    parts, at = [], 0
+    for size in sizes:
+        parts.append(stamp + data[at : at + size])
+        at += size
+    return b"".join(parts)
 
 
 def _jsonable(value: Any) -> Any:

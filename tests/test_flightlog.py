@@ -82,3 +82,23 @@ def test_a_killed_process_loses_at_most_the_last_second(tmp_path):
     assert len(events) >= last + 1 - ticks_per_second
     assert events[-1]["k"] == len(events) - 1  # nothing torn or out of order
     assert os.path.getsize(tmp_path / "record.f32") % 4 == 0
+
+
+def test_a_datagram_of_several_frames_becomes_one_tlog_record_per_frame(tmp_path):
+    log = _log(tmp_path)
+    mav = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    frames = [
+        mavlink.MAVLink_heartbeat_message(2, 3, 81, 4, 3, 3).pack(mav),
+        mavlink.MAVLink_sys_status_message(1, 1, 1, 500, 12000, 100, 80, 0, 0, 0, 0, 0, 0).pack(
+            mav
+        ),
+        mavlink.MAVLink_global_position_int_message(7, 1, 2, 3, 4, 5, 6, 7, 8).pack(mav),
+    ]
+    log.tlog(b"".join(frames), t=50.0)
+    log.tlog(b"\x01\x02garbage", t=51.0)  # kept as it is, never lost
+    log.close()
+    reader = mavutil.mavlink_connection(str(tmp_path / "flight.tlog"))
+    got = []
+    while (m := reader.recv_match()) is not None:
+        got.append(m.get_type())
+    assert got == ["HEARTBEAT", "SYS_STATUS", "GLOBAL_POSITION_INT", "BAD_DATA"]
