@@ -127,6 +127,10 @@ class Safety:
     """A stage that does not complete in its timeout: land all, RTL all, or go on."""
     end: str = field(default="land", metadata={"choices": ("land", "rtl")})
     """How an aborted or interrupted mission brings the vehicles down."""
+    gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
+    """What an ArduPilot vehicle does if the ground station falls silent in flight: before
+    arming, FS_GCS_ENABLE is set to 5 (land where it is: safest for a swarm) or 1 (RTL);
+    ``keep`` leaves the vehicle's own setting."""
 
 
 @dataclass(frozen=True)

@@ -33,7 +33,7 @@ import numpy as np
 from swarmgcs import assignment, control, formations
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.link.gcs import FleetError, GroundStation
-from swarmgcs.link.modes import ModeIntent
+from swarmgcs.link.modes import Autopilot, ModeIntent
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
 HOLD_BEFORE_LAND_S = 1.0
@@ -311,6 +311,7 @@ class Runner:
         start = self.now()
         fleet = self.gcs.fleet
         ids = list(self.sysids)
+        await self._set_gcs_failsafe(ids)
         await fleet.set_mode(ModeIntent.GUIDED, ids)
         self.emit("guided", f"{len(ids)} vehicles in GUIDED")
         await fleet.arm(ids)
@@ -334,6 +335,27 @@ class Runner:
         res.duration_s = self.now() - start
         self.hold_all()
         return res
+
+    async def _set_gcs_failsafe(self, ids: list[int]) -> None:
+        """FS_GCS_ENABLE on the ArduPilot vehicles, so a killed ground station lands them."""
+        value = {"land": 5, "rtl": 1}.get(self.mission.safety.gcs_failsafe)
+        ardupilot = [s for s in ids if self.gcs.autopilot(s) is Autopilot.ARDUPILOT]
+        if value is None or not ardupilot:
+            return
+        res = await self.gcs.fleet.set_param("FS_GCS_ENABLE", value, ardupilot, check=False)
+        what = self.mission.safety.gcs_failsafe
+        if res.failed:
+            self.emit(
+                "warning",
+                f"could not set the GCS failsafe ({what}) on {res.failed}: "
+                f"{res.errors[res.failed[0]]}",
+                failed=res.failed,
+            )
+        self.emit(
+            "failsafe",
+            f"GCS failsafe: {len(res.succeeded)} vehicles {what} if this "
+            "ground station falls silent",
+        )
 
     async def _formation(self, index: int, stage: FormationStage) -> StageResult:
         res = StageResult(stage.name, stage.kind)
@@ -475,7 +497,7 @@ class Runner:
         self.emit("descend", f"{how} sent to {len(res.succeeded)} vehicles")
         start = self.now()
         while self.now() - start < timeout:
-            self._record_tick(self.positions(), None)
+            self._record_tick(self.positions(), None, descending=True)
             if self._landed_count() == len(self.sysids) - int(self.lost_mask().sum()):
                 self.emit("landed", f"all {self._landed_count()} vehicles landed and disarmed")
                 return True
@@ -484,13 +506,17 @@ class Runner:
         return False
 
     # ---- metrics, log, progress ----------------------------------------------------------
-    def _record_tick(self, p, goals, *, rms=math.nan, max_err=math.nan, sp=None, v=None) -> None:
+    def _record_tick(
+        self, p, goals, *, rms=math.nan, max_err=math.nan, sp=None, v=None, descending=False
+    ) -> None:
+        """Metrics and one log row; two airborne vehicles closer than the abort separation
+        end the mission (except while it is already coming down)."""
         live = self.in_mission() & np.isfinite(p).all(axis=1)
         airborne = live & (p[:, 2] > 1.0)
         sep = control.min_separation(p[airborne]) if airborne.sum() >= 2 else math.inf
         if math.isfinite(sep):
             self.min_separation_m = min(self.min_separation_m, sep)
-            if sep < self.mission.safety.abort_separation and goals is not None:
+            if sep < self.mission.safety.abort_separation and not descending:
                 raise MissionAbort(f"two vehicles {sep:.2f} m apart", self.mission.safety.end)
         s = self.status
         s.ticks += 1
