@@ -244,6 +244,4 @@ def run_cascade(
     angles_d, rates_d = acceleration_to_attitude(a_d[:, :2], da_d[:, :2], euler[:, 2], frame)
     euler_d = np.concatenate([angles_d, sp.yaw_rad[:, None]], axis=1)
     rate_d = np.concatenate([rates_d, np.zeros((state.shape[0], 1))], axis=1)
-    return attitude_to_rotor_speed(
-        state, rotor_speed, euler, rate, euler_d, rate_d, thrust, frame
-    )
+    return attitude_to_rotor_speed(state, rotor_speed, euler, rate, euler_d, rate_d, thrust, frame)

@@ -41,8 +41,10 @@ def main(argv: list[str] | None = None) -> int:
     rate = 1.0 / world.dt
     world.motors[:] = Motors.ACTIVE
     t0 = time.perf_counter()
-    for name, offset, seconds in (("climb to 30 m", [0, 0, 30.0], 25.0),
-                                  ("5 m step east", [5.0, 0, 30.0], 10.0)):
+    for name, offset, seconds in (
+        ("climb to 30 m", [0, 0, 30.0], 25.0),
+        ("5 m step east", [5.0, 0, 30.0], 10.0),
+    ):
         goal = start + offset
         world.setpoints.position_enu[:] = goal
         errors = np.empty((round(seconds * rate), world.n))
@@ -53,9 +55,11 @@ def main(argv: list[str] | None = None) -> int:
             errors[k] = np.linalg.norm(d, axis=1)
             axis = 2 if offset[0] == 0 else 0
             peak = max(peak, float(d[:, axis].max()))
-        print(f"{name:>14}: {world.n} vehicles settled within 0.1 m after "
-              f"{_settle(errors, 0.1, rate):5.2f} s, overshoot {peak:.3f} m, "
-              f"final error {errors[-1].max():.4f} m")
+        print(
+            f"{name:>14}: {world.n} vehicles settled within 0.1 m after "
+            f"{_settle(errors, 0.1, rate):5.2f} s, overshoot {peak:.3f} m, "
+            f"final error {errors[-1].max():.4f} m"
+        )
     wall = time.perf_counter() - t0
     print(f"{world.time_s:.1f} s simulated in {wall:.1f} s wall at {rate:.0f} Hz physics")
     return 0

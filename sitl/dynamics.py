@@ -67,9 +67,7 @@ def euler_rates(euler: np.ndarray, omega_body: np.ndarray) -> np.ndarray:
     cp = np.cos(euler[:, 1])
     tp = np.tan(euler[:, 1])
     p, q, r = omega_body[:, 0], omega_body[:, 1], omega_body[:, 2]
-    return np.stack(
-        [p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=1
-    )
+    return np.stack([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=1)
 
 
 def rotor_wrench(rotor_speed: np.ndarray, frame: Airframe) -> np.ndarray:

@@ -8,17 +8,54 @@ Python loop over vehicles anywhere in the step.
 Per vehicle, the motors are in one of three states (:class:`Motors`): OFF
 (disarmed: rotors commanded to zero), IDLE (armed on the ground: rotors at idle
 speed, no lift), ACTIVE (the cascade tracks the setpoints).
+
+Every vehicle has the same rigid body and rotors (:attr:`World.frame`), but a
+group of vehicles may run the cascade with other gains, tilt limit and speed
+limits (:meth:`World.set_cascade_frame`), as a parameter change on one vehicle
+asks; the step then runs the cascade once per group, still batched. A world in
+which every vehicle is disarmed and at rest on the ground (and there is no wind)
+skips the arithmetic: nothing can move, so only time and the land detector's
+timer advance, exactly as the full step would leave them.
 """
 
 from __future__ import annotations
 
 import enum
+import functools
+from dataclasses import fields
 
 import numpy as np
 
 from sitl import autopilot, dynamics
 from sitl.environment import GpsNoise, GpsReceiver, Wind, WindField
 from sitl.params import Airframe
+
+
+class _CachedAirframe(Airframe):
+    """The same airframe, with its derived matrices computed once instead of every step.
+
+    ``Airframe.allocation`` and ``Airframe.mixer`` (a pseudo-inverse) are properties
+    that the cascade and the dynamics evaluate several times per physics step; at
+    small N that is about a third of the step. The numbers are identical. Used only
+    inside :class:`World`; :attr:`World.frame` stays the caller's object.
+    """
+
+    @functools.cached_property
+    def allocation(self) -> np.ndarray:  # type: ignore[override]
+        return Airframe.allocation.fget(self)  # type: ignore[attr-defined]
+
+    @functools.cached_property
+    def mixer(self) -> np.ndarray:  # type: ignore[override]
+        return np.linalg.pinv(self.allocation)
+
+    @functools.cached_property
+    def inertia(self) -> np.ndarray:  # type: ignore[override]
+        return Airframe.inertia.fget(self)  # type: ignore[attr-defined]
+
+
+def _cached(frame: Airframe) -> Airframe:
+    return _CachedAirframe(**{f.name: getattr(frame, f.name) for f in fields(Airframe)})
+
 
 DEFAULT_PHYSICS_RATE_HZ = 400.0
 IDLE_FRACTION_OF_HOVER = 0.3
@@ -36,6 +73,9 @@ class Motors(enum.IntEnum):
     OFF = 0
     IDLE = 1
     ACTIVE = 2
+
+
+_OFF, _IDLE = int(Motors.OFF), int(Motors.IDLE)
 
 
 class World:
@@ -82,6 +122,15 @@ class World:
         self.wind = WindField(wind, self.n, self.rng) if wind is not None else None
         self.gps = GpsReceiver(gps, self.n, self.rng) if gps is not None else None
         self._idle_speed = IDLE_FRACTION_OF_HOVER * hover
+        self._fast_frame = _cached(frame)
+        self._thrust_coefficient = frame.rotors.thrust_coefficient
+        self._land_max_thrust_n = LAND_MAX_THRUST_FRACTION * frame.hover_thrust_n
+        self._cascade_frames: list[tuple[Airframe, Airframe]] = [(frame, self._fast_frame)]
+        """(frame as given, its cached twin); index 0 is :attr:`frame`."""
+        self._cascade_index = np.zeros(self.n, dtype=np.int32)
+        """(N,) index into _cascade_frames of the cascade each vehicle runs."""
+        self._cascade_groups: list[tuple[Airframe, np.ndarray]] | None = None
+        """None while every vehicle runs frame's cascade, else (cached frame, rows) per group."""
 
     # ---- read-outs ------------------------------------------------------------------
     @property
@@ -104,6 +153,34 @@ class World:
         """(N,) bool: the on-board land detector's verdict."""
         return self.landed_timer_s >= LAND_DETECT_S
 
+    def cascade_frame(self, i: int) -> Airframe:
+        """The airframe whose cascade gains and limits vehicle ``i`` runs."""
+        return self._cascade_frames[int(self._cascade_index[i])][0]
+
+    def set_cascade_frame(self, rows: np.ndarray | list[int] | int, frame: Airframe) -> None:
+        """Vehicles ``rows`` run the cascade (gains, tilt and speed limits) of ``frame``.
+
+        The rigid body and rotors stay :attr:`frame`'s: ``frame`` must have the same
+        ``body`` and ``rotors`` sections, so only its ``cascade`` and ``limits`` matter.
+        """
+        if frame.body != self.frame.body or frame.rotors != self.frame.rotors:
+            raise ValueError("a cascade frame must keep the world's body and rotors")
+        known = [given for given, _ in self._cascade_frames]
+        if frame in known:
+            k = known.index(frame)
+        else:
+            self._cascade_frames.append((frame, _cached(frame)))
+            k = len(self._cascade_frames) - 1
+        self._cascade_index[np.atleast_1d(np.asarray(rows, dtype=np.int64))] = k
+        used = np.unique(self._cascade_index)
+        if used.size == 1 and used[0] == 0:
+            self._cascade_groups = None
+        else:
+            self._cascade_groups = [
+                (self._cascade_frames[int(g)][1], np.flatnonzero(self._cascade_index == g))
+                for g in used
+            ]
+
     def thrust_n(self) -> np.ndarray:
         """(N,) N: total rotor thrust now."""
         return dynamics.rotor_wrench(self.rotor_speed, self.frame)[:, 0]
@@ -118,13 +195,18 @@ class World:
     # ---- the step -------------------------------------------------------------------
     def step(self, steps: int = 1) -> None:
         """Advance the world by ``steps`` physics steps of :attr:`dt` seconds."""
-        frame = self.frame
+        if self._all_resting():
+            self._rest(steps)
+            return
+        frame = self._fast_frame
+        idle = np.flatnonzero(self.motors == _IDLE)
+        off = np.flatnonzero(self.motors == _OFF)
         for _ in range(steps):
-            command = autopilot.run_cascade(
-                self.state, self.rotor_speed, self.setpoints, frame, self.acceleration_enu
-            )
-            command[self.motors == Motors.IDLE] = self._idle_speed
-            command[self.motors == Motors.OFF] = 0.0
+            command = self._run_cascade()
+            if idle.size:
+                command[idle] = self._idle_speed
+            if off.size:
+                command[off] = 0.0
             force = self.wind.force(self.velocity_enu, self.dt) if self.wind else None
             velocity_before = self.state[:, dynamics.V]
             self.state, self.rotor_speed, self.on_ground = dynamics.step(
@@ -136,11 +218,57 @@ class World:
             self.steps += 1
         self.time_s = self.steps * self.dt
 
+    def _all_resting(self) -> bool:
+        """Every vehicle disarmed, at rest on the ground, rotors stopped, and no wind."""
+        return bool(
+            self.wind is None
+            and not self.motors.any()  # Motors.OFF == 0
+            and self.on_ground.all()
+            and not self.state[:, 3:6].any()
+            and not self.state[:, 10:13].any()
+            and not self.rotor_speed.any()
+        )
+
+    def _rest(self, steps: int) -> None:
+        """What ``steps`` physics steps do to a world at rest: nothing moves, time passes.
+
+        Exactly the step's result for such vehicles (no thrust, the ground holds
+        them, the land detector keeps counting), without computing it.
+        """
+        self.acceleration_enu = np.zeros_like(self.acceleration_enu)
+        self.rotor_command = np.zeros_like(self.rotor_speed)
+        self.landed_timer_s = self.landed_timer_s + steps * self.dt
+        self.steps += steps
+        self.time_s = self.steps * self.dt
+
+    def _run_cascade(self) -> np.ndarray:
+        """(N, n_rotors) rotor command from the cascade, once per cascade group."""
+        if self._cascade_groups is None:
+            return autopilot.run_cascade(
+                self.state,
+                self.rotor_speed,
+                self.setpoints,
+                self._fast_frame,
+                self.acceleration_enu,
+            )
+        sp = self.setpoints
+        command = np.empty_like(self.rotor_speed)
+        for frame, rows in self._cascade_groups:
+            sub = autopilot.Setpoints(
+                sp.position_enu[rows],
+                sp.velocity_enu[rows],
+                sp.yaw_rad[rows],
+                sp.position_valid[rows],
+            )
+            command[rows] = autopilot.run_cascade(
+                self.state[rows], self.rotor_speed[rows], sub, frame, self.acceleration_enu[rows]
+            )
+        return command
+
     def _detect_landing(self, command: np.ndarray) -> None:
         """The on-board land detector: slow and low thrust for LAND_DETECT_S seconds."""
-        thrust_cmd = (command * command).sum(axis=1) * self.frame.rotors.thrust_coefficient
-        speed = np.linalg.norm(self.velocity_enu, axis=1)
-        calm = (speed < LAND_MAX_SPEED_M_S) & (
-            thrust_cmd < LAND_MAX_THRUST_FRACTION * self.frame.hover_thrust_n
-        )
+        thrust_cmd = np.einsum("ij,ij->i", command, command) * self._thrust_coefficient
+        v = self.state[:, dynamics.V]
+        speed2 = np.einsum("ij,ij->i", v, v)
+        calm = (speed2 < LAND_MAX_SPEED_M_S**2) & (thrust_cmd < self._land_max_thrust_n)
         self.landed_timer_s = np.where(calm, self.landed_timer_s + self.dt, 0.0)

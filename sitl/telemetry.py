@@ -1,0 +1,445 @@
+"""Telemetry streams: which messages each vehicle sends, how often, and their encoding.
+
+Every stream of every vehicle has an interval (s) and a next-due time, held as
+``(n_streams, N)`` arrays. Once per server tick :meth:`Telemetry.tick` finds the
+due rows of each stream with one comparison, computes that message's fields for
+all of them at once (geodesy, frame changes, unit scaling, integer clipping, in
+numpy), and only then loops over the rows to hand each vehicle's values to its
+own pymavlink ``MAVLink`` object, which frames the message (its sequence
+number) into the vehicle's outbox. Rates are in simulated time and timestamps
+are simulated time.
+
+Rates are set per vehicle and message by MAV_CMD_SET_MESSAGE_INTERVAL (interval
+in microseconds: -1 off, 0 default) and per group by REQUEST_DATA_STREAM
+(ArduPilot's stream groups), capped at one message per tick.
+
+Frames: the world is ENU with bodies FLU; MAVLink wants NED with bodies FRD:
+north = y, east = x, down = -z; roll stays, pitch and the pitch/yaw rates change
+sign, yaw (from north, clockwise) = pi/2 - yaw (from east, counter-clockwise).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl import dynamics
+from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
+
+if TYPE_CHECKING:
+    from sitl.vehicle import Fleet
+
+M = mavlink
+_EPS_S = 1e-6
+
+
+@dataclass(frozen=True)
+class Stream:
+    """One telemetry stream."""
+
+    msg_id: int
+    name: str
+    default_hz: float
+    """Default rate; 0 means sent only on request or on an event."""
+    group: int
+    """The REQUEST_DATA_STREAM group (MAV_DATA_STREAM_*) as ArduPilot files it; -1 for none."""
+
+
+STREAMS: tuple[Stream, ...] = (
+    Stream(M.MAVLINK_MSG_ID_HEARTBEAT, "HEARTBEAT", 1.0, -1),
+    Stream(M.MAVLINK_MSG_ID_SYS_STATUS, "SYS_STATUS", 1.0, M.MAV_DATA_STREAM_EXTENDED_STATUS),
+    Stream(M.MAVLINK_MSG_ID_GPS_RAW_INT, "GPS_RAW_INT", 2.0, M.MAV_DATA_STREAM_EXTENDED_STATUS),
+    Stream(
+        M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT,
+        "POSITION_TARGET_GLOBAL_INT",
+        1.0,
+        M.MAV_DATA_STREAM_EXTENDED_STATUS,
+    ),
+    Stream(
+        M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE,
+        "EXTENDED_SYS_STATE",
+        1.0,
+        M.MAV_DATA_STREAM_EXTENDED_STATUS,
+    ),
+    Stream(
+        M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT,
+        "GLOBAL_POSITION_INT",
+        4.0,
+        M.MAV_DATA_STREAM_POSITION,
+    ),
+    Stream(
+        M.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+        "LOCAL_POSITION_NED",
+        4.0,
+        M.MAV_DATA_STREAM_POSITION,
+    ),
+    Stream(M.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", 4.0, M.MAV_DATA_STREAM_EXTRA1),
+    Stream(M.MAVLINK_MSG_ID_SYSTEM_TIME, "SYSTEM_TIME", 1.0, M.MAV_DATA_STREAM_EXTRA3),
+    Stream(M.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 0.2, -1),
+)
+STREAM_INDEX = {s.msg_id: k for k, s in enumerate(STREAMS)}
+ON_REQUEST = frozenset({M.MAVLINK_MSG_ID_AUTOPILOT_VERSION})
+"""Messages answered to MAV_CMD_REQUEST_MESSAGE that are not streamed."""
+
+SENSORS_PRESENT = (
+    M.MAV_SYS_STATUS_SENSOR_3D_GYRO
+    | M.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+    | M.MAV_SYS_STATUS_SENSOR_3D_MAG
+    | M.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+    | M.MAV_SYS_STATUS_SENSOR_GPS
+    | M.MAV_SYS_STATUS_SENSOR_ANGULAR_RATE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_ATTITUDE_STABILIZATION
+    | M.MAV_SYS_STATUS_SENSOR_YAW_POSITION
+    | M.MAV_SYS_STATUS_SENSOR_Z_ALTITUDE_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_XY_POSITION_CONTROL
+    | M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    | M.MAV_SYS_STATUS_AHRS
+    | M.MAV_SYS_STATUS_SENSOR_BATTERY
+    | M.MAV_SYS_STATUS_PREARM_CHECK
+)
+CAPABILITIES = (
+    M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+    | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+    | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST
+)
+FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
+"""Reported as ArduCopter 4.5.7, whose behaviour this SITL follows."""
+_TARGET_MASK_POS = 0xFDF8  # ArduPilot's: ignore velocity, acceleration, yaw, yaw rate
+_TARGET_MASK_POSVEL = 0xFDC0
+_TARGET_MASK_VEL = 0xFDC7
+
+
+def _ints(x: np.ndarray, lo: int, hi: int) -> list[int]:
+    """Round to integers, clipped to [lo, hi], NaN to 0: safe for any struct field."""
+    x = np.nan_to_num(np.asarray(x, dtype=float), nan=0.0, posinf=hi, neginf=lo)
+    return np.clip(np.rint(x), lo, hi).astype(np.int64).tolist()
+
+
+def _floats(x: np.ndarray) -> list[float]:
+    return np.asarray(x, dtype=float).tolist()
+
+
+def yaw_ned(yaw_enu: np.ndarray) -> np.ndarray:
+    """rad from east, counter-clockwise -> rad from north, clockwise, in [-pi, pi)."""
+    return (np.pi / 2.0 - yaw_enu + np.pi) % (2.0 * np.pi) - np.pi
+
+
+class Telemetry:
+    """Stream scheduling and encoding for all vehicles of a :class:`~sitl.vehicle.Fleet`."""
+
+    def __init__(self, fleet: Fleet, *, tick_s: float) -> None:
+        self.fleet = fleet
+        self.tick_s = tick_s
+        n = fleet.n
+        default = np.array([1.0 / s.default_hz if s.default_hz > 0 else np.inf for s in STREAMS])
+        self.default_interval = default
+        self.interval = np.repeat(np.maximum(default, tick_s)[:, None], n, axis=1)
+        """(n_streams, N) s between messages (inf: off)."""
+        self.next_due = np.zeros((len(STREAMS), n))
+        """(n_streams, N) s of simulated time when each stream is next due."""
+        self._encoders = {
+            M.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
+            M.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            M.MAVLINK_MSG_ID_GPS_RAW_INT: self._gps_raw_int,
+            M.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: self._position_target,
+            M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
+            M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position_int,
+            M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
+            M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
+            M.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+            M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
+            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
+        }
+        self._fix: tuple[np.ndarray, np.ndarray] | None = None
+        self._fix_time = 0.0
+        self._fix_tick = -1.0
+        self._next_any = 0.0
+        """s: the earliest next_due of all (tick does nothing before it)."""
+        self.sent = np.zeros(len(STREAMS), dtype=np.int64)
+        """Messages sent per stream, all vehicles (for the benchmark and the summary)."""
+
+    # ---- rates ----------------------------------------------------------------------------
+    def set_interval(self, i: int, msg_id: int, interval_us: float) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL for vehicle i -> MAV_RESULT."""
+        k = STREAM_INDEX.get(msg_id)
+        if k is None or not math.isfinite(interval_us):
+            return M.MAV_RESULT_DENIED  # ArduPilot: "No ap_message for mavlink id"
+        if interval_us == 0:
+            value = max(self.default_interval[k], self.tick_s)
+        elif interval_us == -1:
+            value = np.inf
+        elif interval_us > 0:
+            value = min(max(interval_us * 1e-6, self.tick_s), 60.0)
+        else:
+            return M.MAV_RESULT_DENIED
+        self.interval[k, i] = value
+        self.next_due[k, i] = self._next_any = self.fleet.now
+        return M.MAV_RESULT_ACCEPTED
+
+    def report_interval(self, i: int, msg_id: int) -> int:
+        """MAV_CMD_GET_MESSAGE_INTERVAL: answer with MESSAGE_INTERVAL (-1 off, 0 unknown)."""
+        k = STREAM_INDEX.get(msg_id)
+        if k is None:
+            us = 0
+        elif math.isinf(self.interval[k, i]):
+            us = -1
+        else:
+            us = round(self.interval[k, i] * 1e6)
+        self.fleet.mav[i].message_interval_send(msg_id & 0xFFFF, us)
+        return M.MAV_RESULT_ACCEPTED
+
+    def set_group_rate(self, i: int, group: int, rate_hz: float) -> None:
+        """REQUEST_DATA_STREAM: every stream of ``group`` (ALL: every one but HEARTBEAT)."""
+        value = np.inf if rate_hz <= 0 else min(max(1.0 / rate_hz, self.tick_s), 60.0)
+        for k, s in enumerate(STREAMS):
+            if s.group >= 0 and group in (s.group, M.MAV_DATA_STREAM_ALL):
+                self.interval[k, i] = value
+                self.next_due[k, i] = self._next_any = self.fleet.now
+
+    # ---- sending --------------------------------------------------------------------------
+    def tick(self, now: float) -> None:
+        """Send every stream message that is due at ``now``."""
+        if now + _EPS_S < self._next_any:
+            return
+        for k, s in enumerate(STREAMS):
+            due = self.next_due[k] <= now + _EPS_S
+            if not due.any():
+                continue
+            rows = np.flatnonzero(due)
+            nxt = self.next_due[k, rows] + self.interval[k, rows]
+            # A stream that fell behind (or was just switched on) restarts from now.
+            self.next_due[k, rows] = np.where(nxt <= now, now + self.interval[k, rows], nxt)
+            self._encoders[s.msg_id](rows, now)
+            self.sent[k] += rows.size
+        self._next_any = float(self.next_due.min())
+
+    def can_send(self, msg_id: int) -> bool:
+        """This SITL can send ``msg_id`` (a stream or an on-request message)."""
+        return msg_id in self._encoders
+
+    def send_now(self, i: int, msg_id: int) -> bool:
+        """Send message ``msg_id`` from vehicle i once (MAV_CMD_REQUEST_MESSAGE); False if none."""
+        enc = self._encoders.get(msg_id)
+        if enc is None:
+            return False
+        enc(np.array([i]), self.fleet.now)
+        return True
+
+    # ---- encoders: rows (K,) -> K messages ---------------------------------------------------
+    def _heartbeat(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        armed = f.armed[rows]
+        flying = f.flying()[rows]
+        mode = f.mode[rows]
+        pilotless = np.isin(
+            mode, [int(m) for m, s in MODES.items() if s.behaviour is Behaviour.NO_PILOT]
+        )
+        base = (
+            M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+            | M.MAV_MODE_FLAG_STABILIZE_ENABLED
+            | M.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+            | np.where(flying & ~pilotless, M.MAV_MODE_FLAG_GUIDED_ENABLED, 0)
+            | np.where(armed, M.MAV_MODE_FLAG_SAFETY_ARMED, 0)
+        )
+        status = np.where(
+            f.failsafe_gcs[rows],
+            M.MAV_STATE_CRITICAL,
+            np.where(
+                f.landed_state[rows] == LandedState.ON_GROUND,
+                M.MAV_STATE_STANDBY,
+                M.MAV_STATE_ACTIVE,
+            ),
+        )
+        for i, b, m, st in zip(
+            rows.tolist(), base.tolist(), mode.tolist(), status.tolist(), strict=True
+        ):
+            f.mav[i].heartbeat_send(
+                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, b, m, st, 3
+            )
+
+    def _sys_status(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        health = np.full(rows.size, SENSORS_PRESENT, dtype=np.int64)
+        health &= ~np.where(f.gps_ok()[rows], 0, M.MAV_SYS_STATUS_SENSOR_GPS)
+        health &= ~np.where(f.prearm_ok()[rows], 0, M.MAV_SYS_STATUS_PREARM_CHECK)
+        mv = _ints(f.battery_voltage()[rows] * 1000.0, 0, 65535)
+        ca = _ints(f.battery_current_a[rows] * 100.0, -1, 32767)
+        pct = _ints(f.battery_remaining()[rows] * 100.0, 0, 100)
+        for i, h, v, c, p in zip(rows.tolist(), health.tolist(), mv, ca, pct, strict=True):
+            f.mav[i].sys_status_send(
+                SENSORS_PRESENT, SENSORS_PRESENT, h, 150, v, c, p, 0, 0, 0, 0, 0, 0, 0, 0, 0
+            )
+
+    def _gps(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """This tick's GPS fix for every vehicle (the receiver model advances once per tick)."""
+        if self._fix is None or self._fix_tick != now:
+            self._fix = self.fleet.world.gps_fix(now - self._fix_time)
+            self._fix_time = self._fix_tick = now
+        return self._fix
+
+    def _gps_raw_int(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        pos, vel = self._gps(now)
+        pos, vel = pos[rows], vel[rows]
+        ok = f.gps_ok()[rows]
+        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        speed = np.hypot(vel[:, 0], vel[:, 1])
+        cog = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
+        fix = np.where(ok, M.GPS_FIX_TYPE_3D_FIX, M.GPS_FIX_TYPE_NO_FIX).tolist()
+        lat_i = _ints(np.where(ok, lat * 1e7, 0), -900000000, 900000000)
+        lon_i = _ints(np.where(ok, lon * 1e7, 0), -1800000000, 1800000000)
+        alt_i = _ints(np.where(ok, alt * 1e3, 0), -(2**31), 2**31 - 1)
+        vel_i = _ints(speed * 100.0, 0, 65534)
+        cog_i = _ints(np.where(speed > 0.2, cog * 100.0, 0), 0, 35999)
+        sats = np.where(ok, 10, 0).tolist()
+        t_us = int(now * 1e6)
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].gps_raw_int_send(
+                t_us,
+                fix[k],
+                lat_i[k],
+                lon_i[k],
+                alt_i[k],
+                121,
+                200,
+                vel_i[k],
+                cog_i[k],
+                sats[k],
+                alt_i[k],
+                300,
+                500,
+                100,
+                0,
+                0,
+            )
+
+    def _global_position_int(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        w = f.world
+        pos, vel = w.position_enu[rows], w.velocity_enu[rows]
+        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        hdg = np.degrees(yaw_ned(w.euler[rows, 2])) % 360.0
+        lat_i = _ints(lat * 1e7, -900000000, 900000000)
+        lon_i = _ints(lon * 1e7, -1800000000, 1800000000)
+        alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
+        rel_i = _ints((pos[:, 2] - f.home_enu[rows, 2]) * 1e3, -(2**31), 2**31 - 1)
+        vn = _ints(vel[:, 1] * 100.0, -32768, 32767)
+        ve = _ints(vel[:, 0] * 100.0, -32768, 32767)
+        vd = _ints(-vel[:, 2] * 100.0, -32768, 32767)
+        hdg_i = [h % 36000 for h in _ints(hdg * 100.0, 0, 36000)]
+        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].global_position_int_send(
+                t_ms, lat_i[k], lon_i[k], alt_i[k], rel_i[k], vn[k], ve[k], vd[k], hdg_i[k]
+            )
+
+    def _local_position_ned(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        w = f.world
+        d = w.position_enu[rows] - f.origin_enu[rows]
+        v = w.velocity_enu[rows]
+        ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2], v[:, 1], v[:, 0], -v[:, 2]]))
+        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].local_position_ned_send(t_ms, *ned[k])
+
+    def _attitude(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        w = f.world
+        e = w.euler[rows]
+        rate = w.state[rows][:, dynamics.W]
+        att = _floats(
+            np.column_stack(
+                [e[:, 0], -e[:, 1], yaw_ned(e[:, 2]), rate[:, 0], -rate[:, 1], -rate[:, 2]]
+            )
+        )
+        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].attitude_send(t_ms, *att[k])
+
+    def _extended_sys_state(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        for i, ls in zip(rows.tolist(), f.landed_state[rows].tolist(), strict=True):
+            f.mav[i].extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, ls)
+
+    def _system_time(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        t_unix = int((f.unix_epoch_s + now) * 1e6)
+        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        for i in rows.tolist():
+            f.mav[i].system_time_send(t_unix, t_ms)
+
+    def _home_position(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        home = f.home_enu[rows]
+        lat, lon, alt = f.ltp.enu_to_geodetic(home)
+        lat_i = _ints(lat * 1e7, -900000000, 900000000)
+        lon_i = _ints(lon * 1e7, -1800000000, 1800000000)
+        alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
+        d = home - f.origin_enu[rows]
+        ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2]]))
+        t_us = int(now * 1e6)
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].home_position_send(
+                lat_i[k], lon_i[k], alt_i[k], *ned[k], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us
+            )
+
+    def _position_target(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        has = f.flying()[rows] & np.isin(f.mode[rows], [Mode.GUIDED, Mode.RTL])
+        rows = rows[has]
+        if rows.size == 0:
+            return
+        sp = f.world.setpoints
+        pos, vel = sp.position_enu[rows], sp.velocity_enu[rows]
+        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        vel_only = ~sp.position_valid[rows].all(axis=1)
+        posvel = ~vel_only & (f.target[rows] == Target.POSVEL)
+        mask = np.where(
+            vel_only, _TARGET_MASK_VEL, np.where(posvel, _TARGET_MASK_POSVEL, _TARGET_MASK_POS)
+        ).tolist()
+        lat_i = _ints(np.where(vel_only, 0, lat * 1e7), -900000000, 900000000)
+        lon_i = _ints(np.where(vel_only, 0, lon * 1e7), -1800000000, 1800000000)
+        alt_f = _floats(np.where(vel_only, 0.0, alt))
+        v = _floats(np.column_stack([vel[:, 1], vel[:, 0], -vel[:, 2]]))
+        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        for k, i in enumerate(rows.tolist()):
+            f.mav[i].position_target_global_int_send(
+                t_ms,
+                M.MAV_FRAME_GLOBAL,
+                mask[k],
+                lat_i[k],
+                lon_i[k],
+                alt_f[k],
+                *v[k],
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+                0.0,
+            )
+
+    def _autopilot_version(self, rows: np.ndarray, now: float) -> None:
+        f = self.fleet
+        for i in rows.tolist():
+            uid = (0x5357 << 48) | i  # unique per simulated vehicle
+            f.mav[i].autopilot_version_send(
+                CAPABILITIES,
+                FLIGHT_SW_VERSION,
+                0,
+                0,
+                0,
+                [0] * 8,
+                [0] * 8,
+                [0] * 8,
+                0,
+                0,
+                uid,
+                [0] * 18,
+            )

@@ -1,0 +1,1148 @@
+"""Per-vehicle MAVLink behaviour of every simulated vehicle: ArduPilot Copter semantics.
+
+:class:`Fleet` is the autopilot of all N vehicles of one :class:`~sitl.world.World`.
+Its state is arrays, one row per vehicle (mode, armed, landed state, guided
+target kind, failsafe timers, battery, parameters). Two kinds of work:
+
+* Reacting to a message (:meth:`Fleet.handle`): a command, a mode change, a
+  parameter, a setpoint. This is scalar work for one row, dispatched through
+  tables (message id -> handler, command id -> handler). Setpoints are queued and
+  converted to ENU in one vectorised batch at the next tick
+  (:meth:`Fleet.apply_targets`), because the physics only moves at ticks anyway.
+* Mode logic (:meth:`Fleet.tick`, once per server tick, e.g. 100 Hz): take-off
+  completion, the guided setpoint timeout, landing descent, RTL stages,
+  touchdown, auto-disarm, the GCS failsafe, the battery. Vectorised over rows;
+  Python runs per vehicle only on the rare rows where an event happens.
+
+The physics stays batched in the World; the Fleet only writes
+``world.setpoints`` and ``world.motors``. Everything runs on simulated time,
+``world.time_s``. Outgoing bytes are framed by one pymavlink ``MAVLink`` object
+per vehicle (srcSystem = sysid, srcComponent = 1, MAVLink 2 sequence numbers)
+into that vehicle's outbox; the server sends the outboxes. Telemetry streams
+live in :mod:`sitl.telemetry`. This module must not import swarmgcs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.geodesy import LocalTangentPlane
+from sitl.modes import BOOT_MODE, MODES, Behaviour, LandedState, Mode, RtlPhase, Target
+from sitl.modes import mode_from_number as _mode_from_number
+from sitl.params import Airframe, Gains, Limits
+from sitl.telemetry import Telemetry
+from sitl.world import Motors, World
+
+# ---- constants ---------------------------------------------------------------------------
+AUTOPILOT_COMPONENT = mavlink.MAV_COMP_ID_AUTOPILOT1
+FORCE_ARM = 2989.0
+"""param2 of ARM_DISARM that skips the (non-mandatory) pre-arm checks, as ArduPilot."""
+FORCE_DISARM = 21196.0
+"""param2 of ARM_DISARM that disarms even in the air, as ArduPilot."""
+LAND_PAUSE_S = 4.0
+"""s: a failsafe LAND first hovers this long (ArduCopter set_mode_land_with_pause)."""
+TAKEOFF_DONE_M = 0.1
+"""m: take-off is complete within this of the target altitude."""
+RTL_CLIMB_DONE_M = 0.5
+"""m: the RTL climb is complete within this of the return altitude."""
+RTL_ARRIVED_M = 1.0
+"""m: RTL has arrived above home within this horizontal distance."""
+TOUCHDOWN_GRACE_S = 1.5
+"""s: the land detector is not trusted this soon after a take-off starts."""
+MAX_TEXT = 50
+"""STATUSTEXT.text is char[50]."""
+
+# Battery: ideal momentum theory for the rotors (T^1.5 / sqrt(2 rho A)) over an
+# efficiency, plus the avionics; a 3S LiPo with a linear discharge curve.
+AIR_DENSITY_KG_M3 = 1.225
+ROTOR_DISC_AREA_M2 = 4 * math.pi * 0.127**2
+"""m^2: four 10-inch rotors, the F450's usual props."""
+POWER_EFFICIENCY = 0.35
+"""Figure of merit times motor and ESC efficiency: hover draws about 8 A at 11.1 V."""
+AVIONICS_CURRENT_A = 0.3
+BATTERY_FULL_V = 12.6
+BATTERY_EMPTY_V = 10.5
+BATTERY_NOMINAL_V = 11.1
+BATTERY_RESISTANCE_OHM = 0.02
+
+# Plain ints for the vectorised code (enum attribute access is slow in 3.11).
+_ON_GROUND = int(LandedState.ON_GROUND)
+_IN_AIR = int(LandedState.IN_AIR)
+_TAKEOFF = int(LandedState.TAKEOFF)
+_LANDING = int(LandedState.LANDING)
+_T_HOLD = int(Target.HOLD)
+_T_VELOCITY = int(Target.VELOCITY)
+_T_POSVEL = int(Target.POSVEL)
+_RTL_CLIMB = int(RtlPhase.CLIMB)
+_RTL_RETURN = int(RtlPhase.RETURN)
+_RTL_LOITER = int(RtlPhase.LOITER)
+_RTL_DESCEND = int(RtlPhase.DESCEND)
+_M_OFF = int(Motors.OFF)
+_M_IDLE = int(Motors.IDLE)
+_M_ACTIVE = int(Motors.ACTIVE)
+_MODE_GUIDED = int(Mode.GUIDED)
+_MODE_RTL = int(Mode.RTL)
+_MODE_LAND = int(Mode.LAND)
+_MODE_STABILIZE = int(Mode.STABILIZE)
+
+ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
+DENIED = mavlink.MAV_RESULT_DENIED
+TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+FAILED = mavlink.MAV_RESULT_FAILED
+UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
+
+SEVERITY_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
+SEVERITY_WARNING = mavlink.MAV_SEVERITY_WARNING
+SEVERITY_INFO = mavlink.MAV_SEVERITY_INFO
+
+# Frames of SET_POSITION_TARGET_GLOBAL_INT / COMMAND_INT by what their altitude means.
+_AMSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
+_RELATIVE_FRAMES = frozenset(
+    {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
+)
+_TERRAIN_FRAMES = frozenset(
+    {mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT}
+)
+GLOBAL_FRAMES = _AMSL_FRAMES | _RELATIVE_FRAMES | _TERRAIN_FRAMES
+_FRAME_CODE = {f: 0 for f in _AMSL_FRAMES} | {f: 1 for f in _RELATIVE_FRAMES}
+_FRAME_CODE |= {f: 2 for f in _TERRAIN_FRAMES}
+LOCAL_FRAMES = frozenset(
+    {
+        mavlink.MAV_FRAME_LOCAL_NED,
+        mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
+        mavlink.MAV_FRAME_BODY_NED,
+        mavlink.MAV_FRAME_BODY_OFFSET_NED,
+    }
+)
+
+# POSITION_TARGET_TYPEMASK bits.
+_POS_BITS = 0b111
+_VEL_BITS = 0b111 << 3
+_YAW_IGNORE = 1 << 10
+_YAW_RATE_IGNORE = 1 << 11
+
+
+def _positive(v: float) -> bool:
+    return v > 0.0
+
+
+def _non_negative(v: float) -> bool:
+    return v >= 0.0
+
+
+def _between(lo: float, hi: float) -> Callable[[float], bool]:
+    return lambda v: lo <= v <= hi
+
+
+def _open_closed(lo: float, hi: float) -> Callable[[float], bool]:
+    return lambda v: lo < v <= hi
+
+
+@dataclass(frozen=True)
+class Param:
+    """One parameter: its ArduPilot name, MAVLink type, default and what it means."""
+
+    name: str
+    kind: int
+    """MAV_PARAM_TYPE: REAL32 is a float; the integer types are sent as floats (cast)."""
+    default: Callable[[Airframe], float]
+    doc: str
+    valid: Callable[[float], bool] = _non_negative
+
+
+_I8, _I16, _I32, _F = (
+    mavlink.MAV_PARAM_TYPE_INT8,
+    mavlink.MAV_PARAM_TYPE_INT16,
+    mavlink.MAV_PARAM_TYPE_INT32,
+    mavlink.MAV_PARAM_TYPE_REAL32,
+)
+
+
+def _const(value: float) -> Callable[[Airframe], float]:
+    return lambda _frame: value
+
+
+_P = Param
+# fmt: off
+PARAMS: tuple[Param, ...] = (
+    _P("SYSID_THISMAV", _I16, _const(0.0), "this vehicle's system id (read at boot)",
+       _between(1, 255)),
+    _P("SYSID_MYGCS", _I16, _const(255.0), "system id whose HEARTBEATs feed the GCS failsafe",
+       _between(1, 255)),
+    _P("FS_GCS_ENABLE", _I8, _const(0.0), "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 LAND, 7 BRAKE",
+       _between(0, 7)),
+    _P("FS_GCS_TIMEOUT", _F, _const(5.0), "s without a GCS heartbeat before the failsafe",
+       _positive),
+    _P("GUID_TIMEOUT", _F, _const(3.0), "s: a guided velocity target not renewed stops",
+       _positive),
+    _P("DISARM_DELAY", _I8, _const(10.0), "s landed and idle before auto-disarm (0 never)",
+       _between(0, 127)),
+    _P("WPNAV_SPEED", _F, lambda f: 100.0 * f.limits.speed_horizontal_m_s,
+       "cm/s horizontal speed limit", _positive),
+    _P("WPNAV_SPEED_UP", _F, lambda f: 100.0 * f.limits.speed_up_m_s,
+       "cm/s climb speed limit (also the take-off climb rate)", _positive),
+    _P("WPNAV_SPEED_DN", _F, lambda f: 100.0 * f.limits.speed_down_m_s,
+       "cm/s descent speed limit", _positive),
+    _P("LAND_SPEED", _I16, _const(50.0), "cm/s final descent speed", _between(30, 200)),
+    _P("LAND_SPEED_HIGH", _I16, _const(0.0), "cm/s descent above LAND_ALT_LOW (0: WPNAV_SPEED_DN)",
+       _between(0, 2500)),
+    _P("LAND_ALT_LOW", _I16, _const(1000.0), "cm: below this, descend at LAND_SPEED",
+       _between(100, 10000)),
+    _P("RTL_ALT", _I32, _const(1500.0), "cm above home to return at (0: current)",
+       _between(0, 300000)),
+    _P("RTL_LOITER_TIME", _I32, _const(5000.0), "ms to hover above home before landing",
+       _between(0, 60000)),
+    _P("ANGLE_MAX", _I16, lambda f: 100.0 * f.cascade.max_tilt_deg, "cdeg tilt limit",
+       _between(1000, 8000)),
+    _P("CSC_POS_KP", _F, lambda f: f.cascade.position.kp, "1/s^2 horizontal position kp",
+       _between(0, 50)),
+    _P("CSC_POS_KD", _F, lambda f: f.cascade.position.kd, "1/s horizontal position kd",
+       _open_closed(0, 50)),
+    _P("CSC_ALT_KP", _F, lambda f: f.cascade.altitude.kp, "1/s^2 altitude kp", _between(0, 50)),
+    _P("CSC_ALT_KD", _F, lambda f: f.cascade.altitude.kd, "1/s altitude kd",
+       _open_closed(0, 50)),
+    _P("CSC_ATT_KP", _F, lambda f: f.cascade.attitude.kp, "1/s^2 roll/pitch kp",
+       _between(0, 500)),
+    _P("CSC_ATT_KD", _F, lambda f: f.cascade.attitude.kd, "1/s roll/pitch kd",
+       _open_closed(0, 100)),
+    _P("CSC_YAW_KP", _F, lambda f: f.cascade.yaw.kp, "1/s^2 yaw kp", _between(0, 500)),
+    _P("CSC_YAW_KD", _F, lambda f: f.cascade.yaw.kd, "1/s yaw kd", _open_closed(0, 100)),
+    _P("BATT_CAPACITY", _I32, _const(5000.0), "mAh of the battery", _positive),
+    _P("SIM_GPS_DISABLE", _I8, _const(0.0), "1: the simulated GPS has no fix", _between(0, 1)),
+)
+# fmt: on
+PARAM_INDEX = {p.name: k for k, p in enumerate(PARAMS)}
+_CASCADE_PARAMS = frozenset(
+    {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "ANGLE_MAX"}
+    | {p.name for p in PARAMS if p.name.startswith("CSC_")}
+)
+_INT_LIMITS = {_I8: (-128, 127), _I16: (-32768, 32767), _I32: (-(2**31), 2**31 - 1)}
+
+
+@dataclass(frozen=True)
+class Command:
+    """COMMAND_LONG and COMMAND_INT, made one shape (x, y in degrees times 1e7 when is_int)."""
+
+    command: int
+    param1: float
+    param2: float
+    param3: float
+    param4: float
+    x: float
+    y: float
+    z: float
+    frame: int | None
+    """COMMAND_INT's frame; None for COMMAND_LONG."""
+    source: tuple[int, int]
+    """(system, component) of the sender, for the ACK."""
+
+
+class _Sink:
+    """A pymavlink ``file``: frames written by one vehicle's MAVLink object land in its outbox."""
+
+    __slots__ = ("dirty", "frames", "row")
+
+    def __init__(self, row: int, dirty: list[int]) -> None:
+        self.row = row
+        self.frames: list[bytes] = []
+        self.dirty = dirty
+
+    def write(self, frame: bytes) -> None:
+        if not self.frames:
+            self.dirty.append(self.row)
+        self.frames.append(frame)
+
+
+class Fleet:
+    """The autopilot of every vehicle in ``world``: modes, arming, commands, parameters."""
+
+    def __init__(
+        self,
+        world: World,
+        ltp: LocalTangentPlane,
+        sysids: Sequence[int],
+        *,
+        unix_epoch_s: float = 0.0,
+        tick_s: float = 0.01,
+    ) -> None:
+        n = world.n
+        if len(sysids) != n:
+            raise ValueError(f"{len(sysids)} system ids for {n} vehicles")
+        self.world = world
+        self.ltp = ltp
+        self.n = n
+        self.tick_s = tick_s
+        self.unix_epoch_s = unix_epoch_s
+        """s: the UNIX time that simulated time 0 stands for (SYSTEM_TIME)."""
+        self.sysid = np.asarray(sysids, dtype=np.int64)
+        self.sysids: list[int] = [int(s) for s in sysids]
+
+        # One encoder per vehicle; its file is the vehicle's outbox.
+        self.dirty: list[int] = []
+        """Rows whose outbox has frames waiting (each row once)."""
+        self.outbox = [_Sink(i, self.dirty) for i in range(n)]
+        self.mav = [
+            mavlink.MAVLink(self.outbox[i], srcSystem=s, srcComponent=AUTOPILOT_COMPONENT)
+            for i, s in enumerate(self.sysids)
+        ]
+
+        pos = world.position_enu
+        self.mode = np.full(n, int(BOOT_MODE), dtype=np.int16)
+        self.armed = np.zeros(n, dtype=bool)
+        self.landed_state = np.where(world.on_ground, _ON_GROUND, _IN_AIR).astype(np.int8)
+        self.origin_enu = pos.copy()
+        """(N, 3) m, ENU: the EKF origin (boot position); LOCAL_POSITION_NED is relative to it."""
+        self.home_enu = pos.copy()
+        """(N, 3) m, ENU: home, reset to the current position at arming."""
+        self.epoch = np.zeros(n, dtype=np.int64)
+        """(N,) bumped by every mode change, take-off or reposition: older queued targets drop."""
+        self.target = np.full(n, _T_HOLD, dtype=np.int8)
+        self.target_time = np.zeros(n)
+        """(N,) s: when the last guided velocity / position+velocity target arrived."""
+        self.yaw_rate = np.zeros(n)
+        """(N,) rad/s ENU: guided yaw-rate target (integrated into the yaw setpoint)."""
+        self.takeoff_z = np.zeros(n)
+        self.takeoff_time = np.full(n, -np.inf)
+        self.ground_since = np.zeros(n)
+        """(N,) s: when the vehicle was last armed on, or landed on, the ground."""
+        self.land_pause_until = np.full(n, -np.inf)
+        self.rtl_phase = np.zeros(n, dtype=np.int8)
+        self.rtl_z = np.zeros(n)
+        self.rtl_loiter_until = np.zeros(n)
+        self.gcs_seen = np.full(n, -np.inf)
+        """(N,) s: last HEARTBEAT from SYSID_MYGCS (-inf: never, so no failsafe yet)."""
+        self.failsafe_gcs = np.zeros(n, dtype=bool)
+        self.speed_override = np.full((n, 3), np.nan)
+        """(N, 3) m/s: DO_CHANGE_SPEED's horizontal, up, down limits (NaN: the parameters)."""
+        self.battery_used_mah = np.zeros(n)
+        self.battery_current_a = np.full(n, AVIONICS_CURRENT_A)
+
+        frame = world.frame
+        self.params = {p.name: np.full(n, float(p.default(frame))) for p in PARAMS}
+        self.params["SYSID_THISMAV"][:] = self.sysid
+
+        self.counters = {
+            name: np.zeros(n, dtype=np.int64)
+            for name in (
+                "rx_messages",
+                "rx_bad",
+                "rx_misaddressed",
+                "rx_unhandled",
+                "rx_ignored",
+            )
+        }
+        """Per vehicle: messages handled, bad frames, wrongly addressed, unhandled, ignored."""
+
+        self._after_ack: list[Callable[[], object]] = []
+        """Replies that go out after the COMMAND_ACK of the command that asked for them."""
+        self._pending_global: list[tuple] = []
+        self._pending_enu: list[tuple] = []
+        self._handlers: dict[int, Callable] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
+            mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
+            mavlink.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_target_global,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_target_local,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
+            mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
+            mavlink.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
+            mavlink.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._on_request_data_stream,
+            mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+        }
+        self._commands: dict[int, Callable[[int, Command], int]] = {
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
+            mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
+            mavlink.MAV_CMD_NAV_LAND: lambda i, c: self._cmd_mode(i, Mode.LAND),
+            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH: lambda i, c: self._cmd_mode(i, Mode.RTL),
+            mavlink.MAV_CMD_NAV_LOITER_UNLIM: lambda i, c: self._cmd_mode(i, Mode.LOITER),
+            mavlink.MAV_CMD_DO_SET_MODE: self._cmd_set_mode,
+            mavlink.MAV_CMD_DO_REPOSITION: self._cmd_reposition,
+            mavlink.MAV_CMD_DO_CHANGE_SPEED: self._cmd_change_speed,
+            mavlink.MAV_CMD_PREFLIGHT_CALIBRATION: self._cmd_calibration,
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_GET_MESSAGE_INTERVAL: self._cmd_get_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
+        }
+        self._thrust_coefficient = frame.rotors.thrust_coefficient
+        self.telemetry = Telemetry(self, tick_s=tick_s)
+
+    # ---- derived state ---------------------------------------------------------------------
+    @property
+    def now(self) -> float:
+        """s: simulated time."""
+        return self.world.time_s
+
+    def gps_ok(self) -> np.ndarray:
+        """(N,) bool: the GPS has a 3D fix."""
+        return self.params["SIM_GPS_DISABLE"] == 0
+
+    def flying(self) -> np.ndarray:
+        """(N,) bool: armed and not on the ground (taking off, in the air or landing)."""
+        return self.armed & (self.landed_state != _ON_GROUND)
+
+    def prearm_ok(self) -> np.ndarray:
+        """(N,) bool: the pre-arm checks of each vehicle's current mode pass (GPS if needed)."""
+        needs_gps = np.isin(self.mode, [int(m) for m, s in MODES.items() if s.requires_gps])
+        return self.gps_ok() | ~needs_gps
+
+    def landing_rows(self) -> np.ndarray:
+        """(N,) bool: in a landing descent (LAND, or the last stage of RTL)."""
+        return (self.mode == _MODE_LAND) | (
+            (self.mode == _MODE_RTL) & (self.rtl_phase == _RTL_DESCEND)
+        )
+
+    def battery_remaining(self) -> np.ndarray:
+        """(N,) fraction 0..1 of the battery left."""
+        cap = self.params["BATT_CAPACITY"]
+        return np.clip(1.0 - self.battery_used_mah / cap, 0.0, 1.0)
+
+    def battery_voltage(self) -> np.ndarray:
+        """(N,) V: open-circuit voltage from the charge left, minus the sag under load."""
+        ocv = BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self.battery_remaining()
+        return ocv - BATTERY_RESISTANCE_OHM * self.battery_current_a
+
+    def speed_limits(self, i: int) -> tuple[float, float, float]:
+        """m/s: vehicle i's horizontal, climb and descent limits (DO_CHANGE_SPEED or params)."""
+        base = (
+            self.params["WPNAV_SPEED"][i] / 100.0,
+            self.params["WPNAV_SPEED_UP"][i] / 100.0,
+            self.params["WPNAV_SPEED_DN"][i] / 100.0,
+        )
+        o = self.speed_override[i]
+        return tuple(float(b if np.isnan(v) else v) for b, v in zip(base, o, strict=True))
+
+    # ---- messages in -----------------------------------------------------------------------
+    def handle(self, i: int, msg: mavlink.MAVLink_message) -> bool:
+        """React to one decoded message for vehicle ``i``; False if it was not for us or unknown."""
+        target = getattr(msg, "target_system", None)
+        if target is not None and target != 0 and target != self.sysids[i]:
+            self.counters["rx_misaddressed"][i] += 1
+            return False
+        comp = getattr(msg, "target_component", None)
+        if comp is not None and comp != 0 and comp != AUTOPILOT_COMPONENT:
+            self.counters["rx_misaddressed"][i] += 1
+            return False
+        handler = self._handlers.get(msg.get_msgId())
+        if handler is None:
+            self.counters["rx_unhandled"][i] += 1
+            return False
+        self.counters["rx_messages"][i] += 1
+        handler(i, msg)
+        return True
+
+    def heartbeat_from(self, source_system: int, rows: np.ndarray | None = None) -> None:
+        """A HEARTBEAT from ``source_system`` reached ``rows`` (all vehicles if None)."""
+        mine = self.params["SYSID_MYGCS"] == source_system
+        if rows is not None:
+            sel = np.zeros(self.n, dtype=bool)
+            sel[rows] = True
+            mine &= sel
+        self.gcs_seen[mine] = self.now
+
+    def _on_heartbeat(self, i: int, msg) -> None:
+        if msg.get_srcSystem() == self.params["SYSID_MYGCS"][i]:
+            self.gcs_seen[i] = self.now
+
+    def _on_timesync(self, i: int, msg) -> None:
+        if msg.tc1 == 0:  # a request: answer with our clock (ns of simulated time)
+            self.mav[i].timesync_send(int(self.now * 1e9), msg.ts1)
+
+    # ---- commands ------------------------------------------------------------------------
+    def _on_command_long(self, i: int, msg) -> None:
+        c = Command(
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            msg.param5,
+            msg.param6,
+            msg.param7,
+            None,
+            (msg.get_srcSystem(), msg.get_srcComponent()),
+        )
+        self._run_command(i, c)
+
+    def _on_command_int(self, i: int, msg) -> None:
+        c = Command(
+            msg.command,
+            msg.param1,
+            msg.param2,
+            msg.param3,
+            msg.param4,
+            float(msg.x),
+            float(msg.y),
+            msg.z,
+            msg.frame,
+            (msg.get_srcSystem(), msg.get_srcComponent()),
+        )
+        self._run_command(i, c)
+
+    def _run_command(self, i: int, c: Command) -> None:
+        handler = self._commands.get(c.command)
+        result = UNSUPPORTED if handler is None else handler(i, c)
+        self.ack(i, c.command, result, c.source)
+        while self._after_ack:
+            self._after_ack.pop(0)()
+
+    def ack(self, i: int, command: int, result: int, source: tuple[int, int]) -> None:
+        """COMMAND_ACK to the sender (the MAVLink 2 target fields say who asked)."""
+        self.mav[i].command_ack_send(command, result, 0, 0, source[0], source[1])
+
+    def text(self, i: int, severity: int, text: str) -> None:
+        """One STATUSTEXT from vehicle i."""
+        self.mav[i].statustext_send(severity, text[:MAX_TEXT].encode(), 0, 0)
+
+    def _cmd_arm_disarm(self, i: int, c: Command) -> int:
+        if c.param1 == 1.0:
+            return self.arm(i, force=c.param2 == FORCE_ARM)
+        if c.param1 == 0.0:
+            return self.disarm(i, force=c.param2 == FORCE_DISARM)
+        return UNSUPPORTED
+
+    def arm(self, i: int, *, force: bool = False) -> int:
+        """Arm vehicle i as ArduPilot would: the mode must allow it and, if it needs one, a fix."""
+        if self.armed[i]:
+            return ACCEPTED
+        spec = MODES[Mode(int(self.mode[i]))]
+        if not spec.allows_arming:
+            self.text(i, SEVERITY_CRITICAL, "Arm: Mode not armable")
+            return FAILED
+        if spec.requires_gps and not self.gps_ok()[i]:
+            # Mandatory for a mode that needs a position, so the force value does not help.
+            self.text(
+                i,
+                SEVERITY_CRITICAL,
+                "Arm: Need Position Estimate" if force else "PreArm: Need 3D Fix",
+            )
+            return FAILED
+        now = self.now
+        self.armed[i] = True
+        self.epoch[i] += 1
+        self.failsafe_gcs[i] = False
+        if self.world.on_ground[i]:
+            self.world.motors[i] = _M_IDLE
+            self.landed_state[i] = _ON_GROUND
+            self.ground_since[i] = now
+            self._hold(np.array([i]))
+            self.world.setpoints.yaw_rad[i] = self.world.euler[i, 2]
+            self.home_enu[i] = self.world.position_enu[i]
+            self.telemetry.send_now(i, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+        else:  # armed while falling: the motors start and the mode takes over
+            self.world.motors[i] = _M_ACTIVE
+            self.landed_state[i] = _IN_AIR
+            self._enter(i, Mode(int(self.mode[i])))
+        self.text(i, SEVERITY_INFO, "Arming motors")
+        return ACCEPTED
+
+    def disarm(self, i: int, *, force: bool = False) -> int:
+        """Disarm vehicle i; refused in the air unless forced (param2 21196)."""
+        if not self.armed[i]:
+            return ACCEPTED
+        if not force and self.landed_state[i] != _ON_GROUND:
+            return FAILED
+        self._disarm(i)
+        return ACCEPTED
+
+    def _disarm(self, i: int) -> None:
+        self.armed[i] = False
+        self.world.motors[i] = _M_OFF
+        self.landed_state[i] = _ON_GROUND
+        self.target[i] = _T_HOLD
+        self.yaw_rate[i] = 0.0
+        self.epoch[i] += 1
+        self.text(i, SEVERITY_INFO, "Disarming motors")
+
+    def _cmd_takeoff(self, i: int, c: Command) -> int:
+        if c.frame is not None and c.frame not in (
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
+            mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+        ):
+            return DENIED
+        return self.takeoff(i, c.z)
+
+    def takeoff(self, i: int, altitude_m: float) -> int:
+        """Climb to ``altitude_m`` above home (ArduPilot Mode::do_user_takeoff's checks)."""
+        spec = MODES[Mode(int(self.mode[i]))]
+        if not (spec.user_takeoff and self.armed[i]):
+            return FAILED
+        if self.landed_state[i] != _ON_GROUND:
+            return FAILED  # can't take off again
+        target_z = self.home_enu[i, 2] + float(altitude_m)
+        if not math.isfinite(target_z) or target_z <= self.world.position_enu[i, 2]:
+            return FAILED  # can't take off downwards
+        sp = self.world.setpoints
+        sp.position_enu[i, :2] = self.world.position_enu[i, :2]
+        sp.position_enu[i, 2] = target_z
+        sp.velocity_enu[i] = 0.0
+        sp.position_valid[i] = True
+        self.target[i] = _T_HOLD
+        self.yaw_rate[i] = 0.0
+        self.takeoff_z[i] = target_z
+        self.takeoff_time[i] = self.now
+        self.landed_state[i] = _TAKEOFF
+        self.world.motors[i] = _M_ACTIVE
+        self.epoch[i] += 1
+        return ACCEPTED
+
+    def _cmd_mode(self, i: int, mode: Mode) -> int:
+        return ACCEPTED if self.set_mode(i, mode) else FAILED
+
+    def _cmd_set_mode(self, i: int, c: Command) -> int:
+        return self._set_mode_common(i, int(c.param1), c.param2)
+
+    def _on_set_mode(self, i: int, msg) -> None:
+        result = self._set_mode_common(i, msg.base_mode, msg.custom_mode)
+        # ArduPilot acks the SET_MODE message with command = its message id (11).
+        self.ack(
+            i,
+            mavlink.MAVLINK_MSG_ID_SET_MODE,
+            result,
+            (msg.get_srcSystem(), msg.get_srcComponent()),
+        )
+
+    def _set_mode_common(self, i: int, base_mode: int, custom_mode: float) -> int:
+        if not int(base_mode) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return UNSUPPORTED
+        mode = _mode_from_number(int(custom_mode)) if math.isfinite(custom_mode) else None
+        if mode is None:
+            self.text(i, SEVERITY_WARNING, f"No such mode {custom_mode:g}")
+            return FAILED
+        return ACCEPTED if self.set_mode(i, mode) else FAILED
+
+    def set_mode(self, i: int, mode: Mode, *, land_pause_s: float = 0.0) -> bool:
+        """Change vehicle i's mode (ArduPilot Copter::set_mode); False if refused."""
+        if int(self.mode[i]) == mode:
+            return True
+        spec = MODES[mode]
+        if self.armed[i] and spec.requires_gps and not self.gps_ok()[i]:
+            self.text(i, SEVERITY_WARNING, f"Mode change to {spec.name} failed: requires position")
+            return False
+        if self.landed_state[i] in (_TAKEOFF, _LANDING):
+            self.landed_state[i] = _IN_AIR  # take-off / landing cancelled
+        self.mode[i] = mode
+        self.epoch[i] += 1
+        if not np.isnan(self.speed_override[i]).all():  # DO_CHANGE_SPEED lasts one mode
+            self.speed_override[i] = np.nan
+            self._apply_cascade_params(i)
+        self._enter(i, mode, land_pause_s=land_pause_s)
+        return True
+
+    def _enter(self, i: int, mode: Mode, *, land_pause_s: float = 0.0) -> None:
+        """Initialise mode ``mode`` for vehicle i (its setpoints) from where it is now."""
+        rows = np.array([i])
+        self.target[i] = _T_HOLD
+        self.yaw_rate[i] = 0.0
+        if not self.flying()[i]:
+            self._hold(rows)
+            return
+        behaviour = MODES[mode].behaviour
+        if behaviour in (Behaviour.GUIDED, Behaviour.HOLD):
+            self._hold(rows, stopping=True)
+        elif behaviour is Behaviour.LAND:
+            self._start_landing(rows, land_pause_s)
+        elif behaviour is Behaviour.RETURN:
+            stop = self._stopping_point(rows)
+            z = self.world.position_enu[i, 2]
+            self.rtl_phase[i] = _RTL_CLIMB
+            self.rtl_z[i] = max(z, self.home_enu[i, 2] + self.params["RTL_ALT"][i] / 100.0)
+            sp = self.world.setpoints
+            sp.position_enu[i, :2] = stop[0, :2]
+            sp.position_enu[i, 2] = self.rtl_z[i]
+            sp.velocity_enu[i] = 0.0
+            sp.position_valid[i] = True
+        else:  # NO_PILOT: no throttle ever arrives, so it sinks
+            sp = self.world.setpoints
+            sp.position_valid[i] = False
+            sp.velocity_enu[i] = (0.0, 0.0, -self.params["LAND_SPEED"][i] / 100.0)
+
+    def _stopping_point(self, rows: np.ndarray) -> np.ndarray:
+        """(K, 3) m ENU: where the position PD brings each vehicle to rest without overshoot.
+
+        With the target at p + v kd/kp the PD's speed demand starts equal to v, so it
+        decelerates smoothly onto the point (ArduPilot's get_stopping_point, for this PD).
+        """
+        c = self.world.frame.cascade
+        lag = (
+            np.array([c.position.kd / c.position.kp] * 2 + [c.altitude.kd / c.altitude.kp])
+            if c.position.kp > 0 and c.altitude.kp > 0
+            else np.zeros(3)
+        )
+        return self.world.position_enu[rows] + self.world.velocity_enu[rows] * lag
+
+    def _hold(self, rows: np.ndarray, *, stopping: bool = False) -> None:
+        sp = self.world.setpoints
+        sp.position_enu[rows] = (
+            self._stopping_point(rows) if stopping else self.world.position_enu[rows]
+        )
+        sp.velocity_enu[rows] = 0.0
+        sp.position_valid[rows] = True
+        self.target[rows] = _T_HOLD
+        self.yaw_rate[rows] = 0.0
+
+    def _start_landing(self, rows: np.ndarray, pause_s: float = 0.0) -> None:
+        sp = self.world.setpoints
+        sp.position_enu[rows, :2] = self._stopping_point(rows)[:, :2]
+        sp.position_valid[rows] = (True, True, False)
+        sp.velocity_enu[rows] = 0.0
+        self.land_pause_until[rows] = self.now + pause_s
+        flying = self.flying()[rows]
+        self.landed_state[rows[flying]] = _LANDING
+
+    def _cmd_reposition(self, i: int, c: Command) -> int:
+        change_mode = int(c.param2) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        if self.mode[i] != _MODE_GUIDED and not change_mode:
+            return DENIED
+        lat_e7, lon_e7 = (c.x, c.y) if c.frame is not None else (c.x * 1e7, c.y * 1e7)
+        frame = c.frame if c.frame is not None else mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
+        if not (abs(lat_e7) <= 90e7 and abs(lon_e7) <= 180e7) or frame not in GLOBAL_FRAMES:
+            return DENIED
+        if not math.isfinite(c.z):
+            return DENIED
+        if not self.set_mode(i, Mode.GUIDED):
+            return FAILED
+        if not self.flying()[i]:
+            return ACCEPTED  # ArduPilot accepts it, but a landed copter does not move
+        enu = self._global_to_enu(
+            np.array([i]),
+            np.array([lat_e7]),
+            np.array([lon_e7]),
+            np.array([c.z]),
+            np.array([_FRAME_CODE[frame]]),
+        )[0]
+        sp = self.world.setpoints
+        sp.position_enu[i] = enu
+        sp.velocity_enu[i] = 0.0
+        sp.position_valid[i] = True
+        self.target[i] = _T_HOLD
+        self.yaw_rate[i] = 0.0
+        if self.landed_state[i] == _TAKEOFF:
+            self.landed_state[i] = _IN_AIR
+        self.epoch[i] += 1
+        return ACCEPTED
+
+    def _cmd_change_speed(self, i: int, c: Command) -> int:
+        if not c.param2 > 0.0:
+            return DENIED
+        axis = {0: 0, 1: 0, 2: 1, 3: 2}.get(int(c.param1))
+        if axis is None:
+            return DENIED
+        if self.mode[i] not in (Mode.GUIDED, Mode.RTL):
+            return FAILED
+        self.speed_override[i, axis] = c.param2
+        self._apply_cascade_params(i)
+        return ACCEPTED
+
+    def _cmd_calibration(self, i: int, c: Command) -> int:
+        # ArduPilot: "*preflight*, remember?" The simulated sensors need no calibration.
+        return TEMPORARILY_REJECTED if self.armed[i] else ACCEPTED
+
+    def _cmd_set_message_interval(self, i: int, c: Command) -> int:
+        return self.telemetry.set_interval(i, int(c.param1), c.param2)
+
+    def _cmd_get_message_interval(self, i: int, c: Command) -> int:
+        return self.telemetry.report_interval(i, int(c.param1))
+
+    def _cmd_request_message(self, i: int, c: Command) -> int:
+        # ArduPilot acks first and sends the message after it.
+        msg_id = int(c.param1) if math.isfinite(c.param1) else -1
+        if not self.telemetry.can_send(msg_id):
+            return FAILED
+        self._after_ack.append(lambda: self.telemetry.send_now(i, msg_id))
+        return ACCEPTED
+
+    def _cmd_request_capabilities(self, i: int, c: Command) -> int:
+        msg_id = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+        self._after_ack.append(lambda: self.telemetry.send_now(i, msg_id))
+        return ACCEPTED
+
+    def _on_request_data_stream(self, i: int, msg) -> None:
+        rate = float(msg.req_message_rate) if msg.start_stop else 0.0
+        if msg.start_stop and rate <= 0.0:
+            return
+        self.telemetry.set_group_rate(i, msg.req_stream_id, rate)
+
+    # ---- guided targets ---------------------------------------------------------------------
+    def _on_target_global(self, i: int, msg) -> None:
+        frame = msg.coordinate_frame
+        if frame not in GLOBAL_FRAMES:
+            self.counters["rx_ignored"][i] += 1
+            return
+        self._pending_global.append(
+            (
+                i,
+                self.epoch[i],
+                _FRAME_CODE[frame],
+                msg.type_mask,
+                msg.lat_int,
+                msg.lon_int,
+                msg.alt,
+                msg.vx,
+                msg.vy,
+                msg.vz,
+                msg.yaw,
+                msg.yaw_rate,
+            )
+        )
+
+    def _on_target_local(self, i: int, msg) -> None:
+        frame = msg.coordinate_frame
+        if frame not in LOCAL_FRAMES:
+            self.counters["rx_ignored"][i] += 1
+            return
+        # NED -> ENU; body frames are rotated by the current heading (ArduPilot:
+        # rotate_body_frame_to_NE); offset frames are relative to the current position.
+        east, north, up = msg.y, msg.x, -msg.z
+        ve, vn, vu = msg.vy, msg.vx, -msg.vz
+        if frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
+            yaw = float(self.world.euler[i, 2])  # from east, CCW; body x is forward
+            c, s = math.cos(yaw), math.sin(yaw)
+            fwd, right = msg.x, msg.y
+            east, north = fwd * c + right * s, fwd * s - right * c
+            vf, vr = msg.vx, msg.vy
+            ve, vn = vf * c + vr * s, vf * s - vr * c
+        if frame == mavlink.MAV_FRAME_LOCAL_NED:
+            base = self.origin_enu[i]
+        else:
+            base = self.world.position_enu[i]
+        self._pending_enu.append(
+            (
+                i,
+                self.epoch[i],
+                msg.type_mask,
+                base[0] + east,
+                base[1] + north,
+                base[2] + up,
+                ve,
+                vn,
+                vu,
+                msg.yaw,
+                msg.yaw_rate,
+            )
+        )
+
+    def _global_to_enu(
+        self,
+        rows: np.ndarray,
+        lat_e7: np.ndarray,
+        lon_e7: np.ndarray,
+        alt: np.ndarray,
+        code: np.ndarray,
+    ) -> np.ndarray:
+        """(K, 3) m ENU of global targets; code 0 AMSL, 1 above home, 2 above terrain."""
+        ground_amsl = self.ltp.alt_m  # the simulated ground is flat at the origin's height
+        home_amsl = ground_amsl + self.home_enu[rows, 2]
+        amsl = np.where(code == 0, alt, np.where(code == 1, home_amsl + alt, ground_amsl + alt))
+        return self.ltp.geodetic_to_enu(lat_e7 * 1e-7, lon_e7 * 1e-7, amsl)
+
+    def apply_targets(self) -> None:
+        """Turn the guided targets queued since the last tick into setpoints, in one batch."""
+        if not (self._pending_global or self._pending_enu):
+            return
+        parts = []
+        if self._pending_global:
+            g = np.array(self._pending_global, dtype=float)
+            self._pending_global.clear()
+            uses_pos = (g[:, 3].astype(np.int64) & _POS_BITS) == 0
+            ok = ~uses_pos | ((np.abs(g[:, 4]) <= 90e7) & (np.abs(g[:, 5]) <= 180e7))
+            rows = g[:, 0].astype(np.int64)
+            enu = self._global_to_enu(rows, g[:, 4], g[:, 5], g[:, 6], g[:, 2])
+            # columns: row, epoch, mask, e, n, u, ve, vn, vu, yaw, yaw_rate
+            parts.append(
+                np.column_stack(
+                    [g[:, 0], g[:, 1], g[:, 3], enu, g[:, 8], g[:, 7], -g[:, 9], g[:, 10], g[:, 11]]
+                )[ok]
+            )
+            bad = rows[~ok]
+            np.add.at(self.counters["rx_ignored"], bad, 1)
+        if self._pending_enu:
+            parts.append(np.array(self._pending_enu, dtype=float).reshape(-1, 11))
+            self._pending_enu.clear()
+        t = np.concatenate(parts) if len(parts) > 1 else parts[0]
+        if t.shape[0] == 0:
+            return
+        # The last target of each vehicle wins.
+        rows_all = t[:, 0].astype(np.int64)
+        _, last = np.unique(rows_all[::-1], return_index=True)
+        t = t[t.shape[0] - 1 - last]
+        rows = t[:, 0].astype(np.int64)
+        mask = t[:, 2].astype(np.int64)
+        use_pos = (mask & _POS_BITS) == 0
+        use_vel = (mask & _VEL_BITS) == 0
+        finite = (~use_pos | np.all(np.isfinite(t[:, 3:6]), axis=1)) & (
+            ~use_vel | np.all(np.isfinite(t[:, 6:9]), axis=1)
+        )
+        live = (
+            (t[:, 1] == self.epoch[rows])
+            & (self.mode[rows] == _MODE_GUIDED)
+            & self.flying()[rows]
+            & finite
+        )
+        np.add.at(self.counters["rx_ignored"], rows[~live], 1)
+        t, rows, mask = t[live], rows[live], mask[live]
+        use_pos, use_vel = use_pos[live], use_vel[live]
+        if rows.size == 0:
+            return
+        sp = self.world.setpoints
+        now = self.now
+        # position and velocity, position only, velocity only; anything else stops.
+        both, pos_only, vel_only = use_pos & use_vel, use_pos & ~use_vel, ~use_pos & use_vel
+        r = rows[both]
+        sp.position_enu[r] = t[both, 3:6]
+        sp.velocity_enu[r] = t[both, 6:9]
+        sp.position_valid[r] = True
+        self.target[r] = _T_POSVEL
+        self.target_time[r] = now
+        r = rows[pos_only]
+        sp.position_enu[r] = t[pos_only, 3:6]
+        sp.velocity_enu[r] = 0.0
+        sp.position_valid[r] = True
+        self.target[r] = _T_HOLD
+        r = rows[vel_only]
+        sp.velocity_enu[r] = t[vel_only, 6:9]
+        sp.position_valid[r] = False
+        self.target[r] = _T_VELOCITY
+        self.target_time[r] = now
+        neither = ~(use_pos | use_vel)
+        if neither.any():
+            self._hold(rows[neither], stopping=True)
+        # Yaw: an angle (NED, from north clockwise) wins over a rate.
+        use_yaw = (mask & _YAW_IGNORE) == 0
+        use_rate = ~use_yaw & ((mask & _YAW_RATE_IGNORE) == 0)
+        yaw_ok = use_yaw & np.isfinite(t[:, 9])
+        sp.yaw_rad[rows[yaw_ok]] = np.pi / 2.0 - t[yaw_ok, 9]
+        self.yaw_rate[rows[yaw_ok]] = 0.0
+        rate_ok = use_rate & np.isfinite(t[:, 10])
+        self.yaw_rate[rows[rate_ok]] = -t[rate_ok, 10]
+        if rate_ok.any():
+            self.target_time[rows[rate_ok]] = now
+        self.landed_state[rows[self.landed_state[rows] == _TAKEOFF]] = _IN_AIR
+
+    # ---- parameters ------------------------------------------------------------------------
+    def _send_param(self, i: int, k: int) -> None:
+        p = PARAMS[k]
+        self.mav[i].param_value_send(
+            p.name.encode(), float(self.params[p.name][i]), p.kind, len(PARAMS), k
+        )
+
+    def _on_param_request_list(self, i: int, msg) -> None:
+        for k in range(len(PARAMS)):
+            self._send_param(i, k)
+
+    def _on_param_request_read(self, i: int, msg) -> None:
+        k = msg.param_index if msg.param_index >= 0 else PARAM_INDEX.get(msg.param_id, -1)
+        if 0 <= k < len(PARAMS):
+            self._send_param(i, k)
+        else:
+            self.counters["rx_ignored"][i] += 1
+
+    def _on_param_set(self, i: int, msg) -> None:
+        k = PARAM_INDEX.get(msg.param_id)
+        if k is None:
+            self.counters["rx_ignored"][i] += 1
+            return  # ArduPilot does not answer a set of a parameter it does not have
+        p = PARAMS[k]
+        value = float(msg.param_value)
+        if p.kind in _INT_LIMITS and math.isfinite(value):
+            value = float(round(value))
+        if math.isfinite(value) and p.valid(value):
+            self.params[p.name][i] = value
+            if p.name in _CASCADE_PARAMS:
+                self._apply_cascade_params(i)
+        # Answer with the value now in force (unchanged if the new one was refused).
+        self._send_param(i, k)
+
+    def _apply_cascade_params(self, i: int) -> None:
+        """Vehicle i's cascade gains, tilt and speed limits from its parameters."""
+        v = {name: float(self.params[name][i]) for name in _CASCADE_PARAMS}
+        base = self.world.frame
+        cascade = replace(
+            base.cascade,
+            position=Gains(v["CSC_POS_KP"], v["CSC_POS_KD"]),
+            altitude=Gains(v["CSC_ALT_KP"], v["CSC_ALT_KD"]),
+            attitude=Gains(v["CSC_ATT_KP"], v["CSC_ATT_KD"]),
+            yaw=Gains(v["CSC_YAW_KP"], v["CSC_YAW_KD"]),
+            max_tilt_deg=v["ANGLE_MAX"] / 100.0,
+        )
+        h, up, down = self.speed_limits(i)
+        frame = replace(base, cascade=cascade, limits=Limits(h, up, down))
+        self.world.set_cascade_frame(i, frame)
+
+    # ---- the tick --------------------------------------------------------------------------
+    def tick(self, dt: float) -> None:
+        """Mode logic for every vehicle after the world advanced ``dt`` seconds."""
+        now = self.now
+        if self.armed.any():
+            flying = self.flying()
+            self._tick_guided(now, dt, flying)
+            done = (self.landed_state == _TAKEOFF) & (
+                self.world.position_enu[:, 2] >= self.takeoff_z - TAKEOFF_DONE_M
+            )
+            if done.any():
+                self.landed_state[done] = _IN_AIR
+            self._tick_rtl(now, flying)
+            landing = self.landing_rows()
+            self._tick_descents(now, flying, landing)
+            self._tick_touchdown(now, landing)
+            self._tick_auto_disarm(now)
+        if self.failsafe_gcs.any() or (self.params["FS_GCS_ENABLE"] > 0).any():
+            self._tick_failsafe(now)
+        self._tick_battery(dt)
+
+    def _tick_guided(self, now: float, dt: float, flying: np.ndarray) -> None:
+        """A position+velocity target moves with its velocity (ArduPilot integrates it),
+        a yaw rate turns the yaw target, and a moving target not renewed within
+        GUID_TIMEOUT stops."""
+        in_guided = self.mode == _MODE_GUIDED
+        guided = in_guided & flying
+        if not guided.any():
+            return
+        sp = self.world.setpoints
+        moving = guided & (self.target == _T_POSVEL)
+        if moving.any():
+            sp.position_enu[moving] += sp.velocity_enu[moving] * dt
+        turning = guided & (self.yaw_rate != 0.0)
+        if turning.any():
+            sp.yaw_rad[turning] += self.yaw_rate[turning] * dt
+        stale = in_guided & (now - self.target_time > self.params["GUID_TIMEOUT"])
+        stale &= (self.target != _T_HOLD) | (self.yaw_rate != 0.0)
+        if stale.any():
+            vel_rows = np.flatnonzero(stale & (self.target == _T_VELOCITY))
+            if vel_rows.size:
+                self._hold(vel_rows, stopping=True)
+            pv_rows = np.flatnonzero(stale & (self.target == _T_POSVEL))
+            sp.velocity_enu[pv_rows] = 0.0
+            self.target[stale] = _T_HOLD
+            self.yaw_rate[stale] = 0.0
+
+    def _tick_rtl(self, now: float, flying: np.ndarray) -> None:
+        rtl = (self.mode == _MODE_RTL) & flying
+        if not rtl.any():
+            return
+        sp = self.world.setpoints
+        pos = self.world.position_enu
+        climb = rtl & (self.rtl_phase == _RTL_CLIMB) & (pos[:, 2] >= self.rtl_z - RTL_CLIMB_DONE_M)
+        if climb.any():
+            self.rtl_phase[climb] = _RTL_RETURN
+            sp.position_enu[climb, :2] = self.home_enu[climb, :2]
+            sp.position_enu[climb, 2] = self.rtl_z[climb]
+        away = np.hypot(*(pos[:, :2] - self.home_enu[:, :2]).T)
+        arrived = rtl & (self.rtl_phase == _RTL_RETURN) & (away < RTL_ARRIVED_M)
+        if arrived.any():
+            self.rtl_phase[arrived] = _RTL_LOITER
+            self.rtl_loiter_until[arrived] = now + self.params["RTL_LOITER_TIME"][arrived] / 1e3
+        descend = rtl & (self.rtl_phase == _RTL_LOITER) & (now >= self.rtl_loiter_until)
+        if descend.any():
+            rows = np.flatnonzero(descend)
+            self.rtl_phase[rows] = _RTL_DESCEND
+            self._start_landing(rows)
+            sp.position_enu[rows, :2] = self.home_enu[rows, :2]
+
+    def _tick_descents(self, now: float, flying: np.ndarray, landing: np.ndarray) -> None:
+        sp = self.world.setpoints
+        landing = landing & flying
+        if landing.any():
+            alt = self.world.position_enu[:, 2] - self.home_enu[:, 2]
+            high = np.where(
+                self.params["LAND_SPEED_HIGH"] > 0,
+                self.params["LAND_SPEED_HIGH"],
+                self.params["WPNAV_SPEED_DN"],
+            )
+            low = np.minimum(self.params["LAND_SPEED"], high)
+            speed = np.where(alt > self.params["LAND_ALT_LOW"] / 100.0, high, low) / 100.0
+            speed = np.where(now < self.land_pause_until, 0.0, speed)
+            sp.velocity_enu[landing, 2] = -speed[landing]
+            self.landed_state[landing] = _LANDING
+        sinking = (self.mode == _MODE_STABILIZE) & flying
+        if sinking.any():
+            sp.position_valid[sinking] = False
+            sp.velocity_enu[sinking] = 0.0
+            sp.velocity_enu[sinking, 2] = -self.params["LAND_SPEED"][sinking] / 100.0
+
+    def _tick_touchdown(self, now: float, landing: np.ndarray) -> None:
+        world = self.world
+        down = (
+            self.armed
+            & world.landed
+            & ((self.landed_state == _IN_AIR) | (self.landed_state == _LANDING))
+            & (world.motors == _M_ACTIVE)
+            & (now - self.takeoff_time > TOUCHDOWN_GRACE_S)
+        )
+        # LAND (and RTL's descent) disarm at once on touchdown; an armed landed vehicle
+        # in LAND disarms too.
+        disarm = (down | (self.armed & world.landed & ~self.flying())) & landing
+        for i in np.flatnonzero(disarm):
+            self._disarm(int(i))
+        rest = down & ~disarm
+        if rest.any():
+            self.landed_state[rest] = _ON_GROUND
+            world.motors[rest] = _M_IDLE
+            self.ground_since[rest] = now
+            self._hold(np.flatnonzero(rest))
+
+    def _tick_auto_disarm(self, now: float) -> None:
+        delay = self.params["DISARM_DELAY"]
+        idle = (
+            self.armed
+            & (self.landed_state == _ON_GROUND)
+            & (delay > 0)
+            & (now - self.ground_since >= delay)
+        )
+        for i in np.flatnonzero(idle):
+            self._disarm(int(i))
+
+    def _tick_failsafe(self, now: float) -> None:
+        enabled = self.params["FS_GCS_ENABLE"] > 0
+        late = (now - self.gcs_seen) > self.params["FS_GCS_TIMEOUT"]
+        seen = np.isfinite(self.gcs_seen)
+        recovered = self.failsafe_gcs & ~late
+        for i in np.flatnonzero(recovered):
+            self.failsafe_gcs[i] = False
+            self.text(int(i), SEVERITY_WARNING, "GCS Failsafe Cleared")
+        trigger = enabled & seen & late & ~self.failsafe_gcs
+        for i in np.flatnonzero(trigger):
+            self.failsafe_gcs[i] = True
+            self._failsafe_action(int(i))
+
+    def _failsafe_action(self, i: int) -> None:
+        """ArduPilot failsafe_gcs_on_event: what FS_GCS_ENABLE asks, or disarm on the ground."""
+        if not self.armed[i]:
+            self.text(i, SEVERITY_WARNING, "GCS Failsafe")
+            return
+        if self.landed_state[i] == _ON_GROUND:
+            self._disarm(i)
+            self.text(i, SEVERITY_WARNING, "GCS Failsafe - Disarming")
+            return
+        if self.landing_rows()[i]:
+            self.text(i, SEVERITY_WARNING, "GCS Failsafe - Continuing Landing")
+            return
+        self.text(i, SEVERITY_WARNING, "GCS Failsafe")
+        action = int(self.params["FS_GCS_ENABLE"][i])
+        if action in (4, 5):
+            self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+        elif action == 7:
+            if not self.set_mode(i, Mode.BRAKE):
+                self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+        elif not self.set_mode(i, Mode.RTL):
+            self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+
+    def _tick_battery(self, dt: float) -> None:
+        w = self.world.rotor_speed
+        thrust = np.einsum("ij,ij->i", w, w) * self._thrust_coefficient
+        power_w = thrust**1.5 / math.sqrt(2.0 * AIR_DENSITY_KG_M3 * ROTOR_DISC_AREA_M2)
+        self.battery_current_a = AVIONICS_CURRENT_A + power_w / POWER_EFFICIENCY / (
+            BATTERY_NOMINAL_V
+        )
+        self.battery_used_mah += self.battery_current_a * dt / 3.6
+
+    # ---- summary ---------------------------------------------------------------------------
+    def totals(self) -> dict[str, int]:
+        """Counter totals over all vehicles."""
+        return {name: int(c.sum()) for name, c in self.counters.items()}

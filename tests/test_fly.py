@@ -1,0 +1,134 @@
+"""`swarmgcs fly`: the paper's scenario end to end on the bundled SITL over real UDP (issue 6)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from swarmgcs.flightlog import read_events, read_record
+
+ROOT = Path(__file__).resolve().parents[1]
+MISSION = ROOT / "missions" / "square_triangle.toml"
+SPEEDUP = "4"
+
+
+def _fly(*args: str, timeout: float = 240.0, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "swarmgcs", "fly", *args], capture_output=True, text=True,
+        timeout=timeout, cwd=ROOT, **kw,
+    )
+
+
+def _only_flight(log_dir: Path) -> Path:
+    flights = [p for p in log_dir.iterdir() if p.is_dir()]
+    assert len(flights) == 1, flights
+    return flights[0]
+
+
+@pytest.fixture(scope="module")
+def paper_flight(tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("flights")
+    out = _fly(str(MISSION), "--speedup", SPEEDUP, "--log-dir", str(log_dir))
+    return out, _only_flight(log_dir)
+
+
+@pytest.mark.timeout(300)
+def test_the_papers_scenario_flies_and_lands(paper_flight):
+    out, flight = paper_flight
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert summary["result"] == "ok"
+    assert summary["vehicles"] == 20 and summary["landed"] == 20
+    assert summary["min_separation_m"] >= 2.0
+    stages = {s["name"]: s for s in summary["stages"]}
+    assert [s["kind"] for s in summary["stages"]] == ["takeoff", "formation", "formation", "land"]
+    assert all(s["completed"] for s in summary["stages"])
+    for name in ("square", "triangle"):
+        assert stages[name]["final_rms_m"] < 0.5
+        assert stages[name]["max_overshoot_m"] < 0.5
+        assert stages[name]["settle_s"] is not None
+    assert stages["square"]["settle_s"] < 30.0
+    assert stages["triangle"]["settle_s"] < 10.0
+    assert "link budget" in out.stdout
+
+
+@pytest.mark.timeout(300)
+def test_the_flight_log_is_complete(paper_flight):
+    _, flight = paper_flight
+    rec = read_record(flight)
+    t = rec.scalars["t"]
+    assert t.size > 300 and (t[1:] >= t[:-1]).all()
+    # the record holds the formation: the last square tick is within the tolerance
+    square = rec.scalars["stage"] == 1
+    assert rec.scalars["rms_error_m"][square][-1] < 0.5
+    events = [e["kind"] for e in read_events(flight)]
+    for kind in ("stage", "assign", "armed", "takeoff", "landed"):
+        assert kind in events
+    # the tlog is every datagram, readable by pymavlink
+    tlog = mavutil.mavlink_connection(str(flight / "flight.tlog"))
+    kinds: dict[str, int] = {}
+    while (msg := tlog.recv_match()) is not None:
+        kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1
+    assert kinds.get("GLOBAL_POSITION_INT", 0) > 20 * 100
+    assert kinds.get("SET_POSITION_TARGET_GLOBAL_INT", 0) > 20 * 100
+    assert kinds.get("HEARTBEAT", 0) > 20 * 10
+    for name in ("initial_positions", "assigned_paths", "formation_square", "formation_triangle",
+                 "transition_paths", "formation_error", "min_separation", "altitude"):
+        assert (flight / f"{name}.png").stat().st_size > 10_000, name
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "words"),
+    [
+        ("spacing = 5.0              # m", "spacng = 5.0", "unknown key"),
+        ("count = 20 ", 'count = "twenty" ', "whole number"),
+        ("spacing = 5.0              # m", "spacing = 1.0", "safety radius"),
+        ("centre = [0.0, 0.0]        # m", "centre = [500.0, 0.0] #", "outside the geofence"),
+    ],
+)
+def test_a_bad_mission_exits_2_with_one_line_and_nothing_armed(tmp_path, old, new, words):
+    text = MISSION.read_text()
+    assert old in text
+    path = tmp_path / "bad.toml"
+    path.write_text(text.replace(old, new, 1))
+    out = _fly(str(path), "--log-dir", str(tmp_path / "logs"), timeout=60)
+    assert out.returncode == 2
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and words in lines[0] and str(path) in lines[0], out.stderr
+    assert "Traceback" not in out.stderr + out.stdout
+    assert "starting the embedded SITL" not in out.stdout  # nothing started, nothing armed
+    assert not (tmp_path / "logs").exists()
+
+
+@pytest.mark.timeout(300)
+def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarmgcs", "fly", str(MISSION), "--speedup", SPEEDUP,
+         "--log-dir", str(tmp_path), "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+    )
+    seen = []
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        seen.append(line)
+        if "square" in line and "RMS" in line:  # the law is flying the square
+            proc.send_signal(signal.SIGINT)
+            break
+    rest, _ = proc.communicate(timeout=240)
+    text = "".join(seen) + rest
+    assert proc.returncode == 130, text[-3000:]
+    flight = _only_flight(tmp_path)
+    summary = json.loads((flight / "summary.json").read_text())
+    assert summary["result"].startswith("interrupted")
+    assert summary["landed"] == 20
+    names = [s["name"] for s in summary["stages"]]
+    assert names == ["takeoff"]  # the square never completed
+    events = [e["kind"] for e in read_events(flight)]
+    assert "abort" in events and events[-1] == "landed"
+    assert read_record(flight).scalars["t"].size > 50
