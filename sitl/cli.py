@@ -99,7 +99,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="LAT,LON,ALT",
         help="origin and ground altitude AMSL (default {},{},{})".format(*DEFAULT_HOME),
     )
-    p.add_argument("--layout", choices=("random", "grid"), default="random")
+    p.add_argument(
+        "--layout",
+        choices=("random", "grid"),
+        default="random",
+        help="random: uniform, never closer than --min-separation; grid: rows of "
+        "ceil(sqrt(COUNT)) (default %(default)s)",
+    )
     p.add_argument(
         "--spread",
         type=_positive,
@@ -216,6 +222,8 @@ def build(args: argparse.Namespace) -> Sim:
     """Build the world, fleet, link and server from parsed options (sockets are bound here)."""
     if args.count < 1:
         raise UsageError("--count must be at least 1")
+    if args.seed < 0:
+        raise UsageError("--seed must be zero or more")
     if args.gcs is None:
         last = args.base_port + args.count - 1
         if args.base_port < 1 or last > 65535:

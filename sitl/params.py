@@ -10,6 +10,7 @@ Frames: body FLU (x forward, y left, z up); world ENU (z up).
 
 from __future__ import annotations
 
+import functools
 import math
 import tomllib
 from dataclasses import dataclass, fields
@@ -115,12 +116,13 @@ class Airframe:
         n = len(self.rotors.spins)
         return math.sqrt(self.hover_thrust_n / (n * self.rotors.thrust_coefficient))
 
-    @property
+    @functools.cached_property
     def inertia(self) -> np.ndarray:
-        """(3,) kg m^2: diagonal inertia in body FLU."""
-        return np.asarray(self.body.inertia_kgm2, dtype=float)
+        """(3,) kg m^2: diagonal inertia in body FLU (computed once: the physics reads it
+        several times per step)."""
+        return _frozen(np.asarray(self.body.inertia_kgm2, dtype=float))
 
-    @property
+    @functools.cached_property
     def allocation(self) -> np.ndarray:
         """(4, n) map from squared rotor speeds (rad/s)^2 to [F, tau_x, tau_y, tau_z].
 
@@ -134,19 +136,26 @@ class Airframe:
         k_M = self.rotors.moment_coefficient
         pos = np.asarray(self.rotors.positions, dtype=float)
         spins = np.asarray(self.rotors.spins, dtype=float)
-        return np.vstack(
-            [
-                k_F * np.ones(len(spins)),
-                k_F * arm * pos[:, 1],
-                -k_F * arm * pos[:, 0],
-                k_M * spins,
-            ]
+        return _frozen(
+            np.vstack(
+                [
+                    k_F * np.ones(len(spins)),
+                    k_F * arm * pos[:, 1],
+                    -k_F * arm * pos[:, 0],
+                    k_M * spins,
+                ]
+            )
         )
 
-    @property
+    @functools.cached_property
     def mixer(self) -> np.ndarray:
         """(n, 4) inverse of :attr:`allocation`: [F, tau] -> squared rotor speeds."""
-        return np.linalg.pinv(self.allocation)
+        return _frozen(np.linalg.pinv(self.allocation))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
 
 
 _SECTIONS = {"body": Body, "rotors": Rotors, "cascade": Cascade, "limits": Limits}

@@ -669,12 +669,12 @@ class Fleet:
         With the target at p + v kd/kp the PD's speed demand starts equal to v, so it
         decelerates smoothly onto the point (ArduPilot's get_stopping_point, for this PD).
         """
-        c = self.world.frame.cascade
-        lag = (
-            np.array([c.position.kd / c.position.kp] * 2 + [c.altitude.kd / c.altitude.kp])
-            if c.position.kp > 0 and c.altitude.kp > 0
-            else np.zeros(3)
-        )
+        p = self.params
+        with np.errstate(divide="ignore", invalid="ignore"):
+            h = p["CSC_POS_KD"][rows] / p["CSC_POS_KP"][rows]
+            v = p["CSC_ALT_KD"][rows] / p["CSC_ALT_KP"][rows]
+        lag = np.column_stack([h, h, v])
+        lag = np.where(np.isfinite(lag), lag, 0.0)  # kp = 0: no position loop, no lead
         return self.world.position_enu[rows] + self.world.velocity_enu[rows] * lag
 
     def _hold(self, rows: np.ndarray, *, stopping: bool = False) -> None:

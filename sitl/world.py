@@ -21,41 +21,12 @@ timer advance, exactly as the full step would leave them.
 from __future__ import annotations
 
 import enum
-import functools
-from dataclasses import fields
 
 import numpy as np
 
 from sitl import autopilot, dynamics
 from sitl.environment import GpsNoise, GpsReceiver, Wind, WindField
 from sitl.params import Airframe
-
-
-class _CachedAirframe(Airframe):
-    """The same airframe, with its derived matrices computed once instead of every step.
-
-    ``Airframe.allocation`` and ``Airframe.mixer`` (a pseudo-inverse) are properties
-    that the cascade and the dynamics evaluate several times per physics step; at
-    small N that is about a third of the step. The numbers are identical. Used only
-    inside :class:`World`; :attr:`World.frame` stays the caller's object.
-    """
-
-    @functools.cached_property
-    def allocation(self) -> np.ndarray:  # type: ignore[override]
-        return Airframe.allocation.fget(self)  # type: ignore[attr-defined]
-
-    @functools.cached_property
-    def mixer(self) -> np.ndarray:  # type: ignore[override]
-        return np.linalg.pinv(self.allocation)
-
-    @functools.cached_property
-    def inertia(self) -> np.ndarray:  # type: ignore[override]
-        return Airframe.inertia.fget(self)  # type: ignore[attr-defined]
-
-
-def _cached(frame: Airframe) -> Airframe:
-    return _CachedAirframe(**{f.name: getattr(frame, f.name) for f in fields(Airframe)})
-
 
 DEFAULT_PHYSICS_RATE_HZ = 400.0
 IDLE_FRACTION_OF_HOVER = 0.3
@@ -122,11 +93,10 @@ class World:
         self.wind = WindField(wind, self.n, self.rng) if wind is not None else None
         self.gps = GpsReceiver(gps, self.n, self.rng) if gps is not None else None
         self._idle_speed = IDLE_FRACTION_OF_HOVER * hover
-        self._fast_frame = _cached(frame)
         self._thrust_coefficient = frame.rotors.thrust_coefficient
         self._land_max_thrust_n = LAND_MAX_THRUST_FRACTION * frame.hover_thrust_n
-        self._cascade_frames: list[tuple[Airframe, Airframe]] = [(frame, self._fast_frame)]
-        """(frame as given, its cached twin); index 0 is :attr:`frame`."""
+        self._cascade_frames: list[Airframe] = [frame]
+        """The cascades in use; index 0 is :attr:`frame`."""
         self._cascade_index = np.zeros(self.n, dtype=np.int32)
         """(N,) index into _cascade_frames of the cascade each vehicle runs."""
         self._cascade_groups: list[tuple[Airframe, np.ndarray]] | None = None
@@ -155,7 +125,7 @@ class World:
 
     def cascade_frame(self, i: int) -> Airframe:
         """The airframe whose cascade gains and limits vehicle ``i`` runs."""
-        return self._cascade_frames[int(self._cascade_index[i])][0]
+        return self._cascade_frames[int(self._cascade_index[i])]
 
     def set_cascade_frame(self, rows: np.ndarray | list[int] | int, frame: Airframe) -> None:
         """Vehicles ``rows`` run the cascade (gains, tilt and speed limits) of ``frame``.
@@ -165,11 +135,11 @@ class World:
         """
         if frame.body != self.frame.body or frame.rotors != self.frame.rotors:
             raise ValueError("a cascade frame must keep the world's body and rotors")
-        known = [given for given, _ in self._cascade_frames]
+        known = self._cascade_frames
         if frame in known:
             k = known.index(frame)
         else:
-            self._cascade_frames.append((frame, _cached(frame)))
+            self._cascade_frames.append(frame)
             k = len(self._cascade_frames) - 1
         self._cascade_index[np.atleast_1d(np.asarray(rows, dtype=np.int64))] = k
         used = np.unique(self._cascade_index)
@@ -177,7 +147,7 @@ class World:
             self._cascade_groups = None
         else:
             self._cascade_groups = [
-                (self._cascade_frames[int(g)][1], np.flatnonzero(self._cascade_index == g))
+                (self._cascade_frames[int(g)], np.flatnonzero(self._cascade_index == g))
                 for g in used
             ]
 
@@ -198,7 +168,7 @@ class World:
         if self._all_resting():
             self._rest(steps)
             return
-        frame = self._fast_frame
+        frame = self.frame
         idle = np.flatnonzero(self.motors == _IDLE)
         off = np.flatnonzero(self.motors == _OFF)
         for _ in range(steps):
@@ -248,7 +218,7 @@ class World:
                 self.state,
                 self.rotor_speed,
                 self.setpoints,
-                self._fast_frame,
+                self.frame,
                 self.acceleration_enu,
             )
         sp = self.setpoints

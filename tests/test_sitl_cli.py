@@ -392,6 +392,7 @@ def test_grid_layout_spacing(sitl_factory):
         (["--count", "30", "--spread", "3"], "larger --spread"),
         (["--count", "3", "--base-port", "65534"], "valid UDP ports"),
         (["--count", "2", "--bogus"], "unrecognized"),
+        (["--count", "2", "--seed", "-1"], "--seed"),
     ],
 )
 @pytest.mark.timeout(30)
