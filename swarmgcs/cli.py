@@ -19,6 +19,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "fly": ("swarmgcs.fly", "fly a mission (with no vehicles named, on the embedded SITL)"),
     "status": ("swarmgcs.link.status", "connect to vehicles and print a table of what was found"),
     "report": ("swarmgcs.report", "write a flight's figures and print its summary"),
+    "tui": ("swarmgcs.tui.monitor", "watch vehicles in the TUI without flying a mission"),
 }
 
 

@@ -15,7 +15,7 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
+import time
 from pathlib import Path
 
 from swarmgcs import mission as mission_mod
@@ -48,6 +48,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--log-dir", type=Path, default=Path("flights"), help="where logs go")
     parser.add_argument("--no-report", action="store_true", help="skip the figures at the end")
+    parser.add_argument(
+        "--tui", action="store_true", help="fly under the operator TUI instead of progress lines"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -75,6 +78,16 @@ def _free_udp_block(start: int, count: int) -> int:
             for s in socks:
                 s.close()
     raise FlyError(f"no block of {count} free UDP ports on 127.0.0.1 above {start}")
+
+
+def _die_with_parent() -> None:
+    """In the child: SIGTERM when this ground station dies, even by SIGKILL (Linux), so an
+    embedded simulator never outlives the flight that started it."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
 
 
 class EmbeddedSitl:
@@ -117,32 +130,24 @@ class EmbeddedSitl:
         return f"udpout:127.0.0.1:{self.base_port}-{last}"
 
     def start(self, log_path: Path) -> None:
-        self.proc = subprocess.Popen(
-            self.argv,
-            stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT,
-            text=True,
-            start_new_session=True,  # the operator's Ctrl-C goes to us, not to the simulator
-        )
-        ready = threading.Event()
-        log = open(log_path, "w")  # noqa: SIM115 - closed by the reader thread
-
-        def read() -> None:
-            assert self.proc is not None and self.proc.stdout is not None
-            with log:
-                for line in self.proc.stdout:
-                    log.write(line)
-                    log.flush()
-                    self.lines.append(line.rstrip())
-                    if "ready" in line:
-                        ready.set()
-            ready.set()
-
-        threading.Thread(target=read, name="sitl-output", daemon=True).start()
-        if not ready.wait(SITL_START_TIMEOUT_S) or self.proc.poll() is not None:
-            tail = "; ".join(self.lines[-3:]) or "no output"
-            self.stop()
-            raise FlyError(f"the embedded SITL did not start: {tail}")
+        """Start it with its output going straight to ``log_path`` (no pipe that could
+        break if this process dies), and wait for its ready line."""
+        with open(log_path, "w") as out:
+            self.proc = subprocess.Popen(
+                self.argv, stdout=out, stderr=subprocess.STDOUT, text=True,
+                start_new_session=True,  # the operator's Ctrl-C goes to us, not to the simulator
+                preexec_fn=_die_with_parent,
+            )
+        deadline = time.monotonic() + SITL_START_TIMEOUT_S
+        while time.monotonic() < deadline and self.proc.poll() is None:
+            self.lines = log_path.read_text().splitlines()
+            if any("ready" in line for line in self.lines):
+                return
+            time.sleep(0.05)
+        self.lines = log_path.read_text().splitlines()
+        tail = "; ".join(self.lines[-3:]) or "no output"
+        self.stop()
+        raise FlyError(f"the embedded SITL did not start: {tail}")
 
     def stop(self) -> None:
         if self.proc is None or self.proc.poll() is not None:
@@ -251,7 +256,13 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, on_signal)
         try:
-            summary = await runner.run()
+            if getattr(args, "tui", False):  # the TUI: progress shown, commands to runner.request
+                from swarmgcs.tui.app import fly_with_tui
+
+                summary, quit_early = await fly_with_tui(runner, on_interrupt=on_signal)
+                interrupted = interrupted or quit_early
+            else:
+                summary = await runner.run()
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

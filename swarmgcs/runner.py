@@ -87,6 +87,8 @@ class StageResult:
     max_overshoot_m: float | None = None
     duration_s: float = 0.0
     note: str = ""
+    skipped: bool = False
+    """The operator skipped it: not completed, but no timeout policy applies."""
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -219,7 +221,7 @@ class Runner:
                     f"{stage.name}: {'done' if res.completed else res.note}",
                     result=res.as_dict(),
                 )
-                if not res.completed and not isinstance(stage, LandStage):
+                if not res.completed and not res.skipped and not isinstance(stage, LandStage):
                     policy = self.mission.safety.on_timeout
                     if policy != "continue":
                         raise MissionAbort(f"stage '{stage.name}' {res.note}", policy)
@@ -298,6 +300,7 @@ class Runner:
                 )
             elif c is Command.DISARM:
                 res = await self.gcs.fleet.disarm(list(req.sysids), force=req.force, check=False)
+                self.landed_ids.update(res.succeeded)  # a disarmed vehicle is out of the mission
                 self.emit(
                     "disarm",
                     f"disarm {list(req.sysids)}: ok {res.succeeded}, "
@@ -362,6 +365,8 @@ class Runner:
         spec = stage.spec(self.mission.path.parent)
         law = self.law
         members, goals_of, starts = self._assign(spec, self.in_mission())
+        if self.status.paused:  # paused before this stage began: hold where they are now
+            self._pause_hold = self.positions().copy()
         start = self.now()
         paused_s = 0.0
         below_since: float | None = None
@@ -373,6 +378,7 @@ class Runner:
         while True:
             if await self._handle_requests() == "skip":
                 res.note = "skipped by the operator"
+                res.skipped = True
                 break
             active = self.in_mission()
             if not np.array_equal(active, members):
