@@ -143,6 +143,12 @@ def _open_closed(lo: float, hi: float) -> Callable[[float], bool]:
     return lambda v: lo < v <= hi
 
 
+def _as_int(x: float, default: int = -1) -> int:
+    """A command's float parameter as an integer; ``default`` for NaN or infinity (a
+    client's garbage must be refused with a MAV_RESULT, never raise)."""
+    return int(x) if math.isfinite(x) else default
+
+
 @dataclass(frozen=True)
 class Param:
     """One parameter: its ArduPilot name, MAVLink type, default and what it means."""
@@ -596,7 +602,7 @@ class Fleet:
         return ACCEPTED if self.set_mode(i, mode) else FAILED
 
     def _cmd_set_mode(self, i: int, c: Command) -> int:
-        return self._set_mode_common(i, int(c.param1), c.param2)
+        return self._set_mode_common(i, _as_int(c.param1), c.param2)
 
     def _on_set_mode(self, i: int, msg) -> None:
         result = self._set_mode_common(i, msg.base_mode, msg.custom_mode)
@@ -697,7 +703,7 @@ class Fleet:
         self.landed_state[rows[flying]] = _LANDING
 
     def _cmd_reposition(self, i: int, c: Command) -> int:
-        change_mode = int(c.param2) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
+        change_mode = _as_int(c.param2, 0) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode[i] != _MODE_GUIDED and not change_mode:
             return DENIED
         lat_e7, lon_e7 = (c.x, c.y) if c.frame is not None else (c.x * 1e7, c.y * 1e7)
@@ -731,7 +737,7 @@ class Fleet:
     def _cmd_change_speed(self, i: int, c: Command) -> int:
         if not c.param2 > 0.0:
             return DENIED
-        axis = {0: 0, 1: 0, 2: 1, 3: 2}.get(int(c.param1))
+        axis = {0: 0, 1: 0, 2: 1, 3: 2}.get(_as_int(c.param1))
         if axis is None:
             return DENIED
         if self.mode[i] not in (Mode.GUIDED, Mode.RTL):
@@ -745,10 +751,10 @@ class Fleet:
         return TEMPORARILY_REJECTED if self.armed[i] else ACCEPTED
 
     def _cmd_set_message_interval(self, i: int, c: Command) -> int:
-        return self.telemetry.set_interval(i, int(c.param1), c.param2)
+        return self.telemetry.set_interval(i, _as_int(c.param1), c.param2)
 
     def _cmd_get_message_interval(self, i: int, c: Command) -> int:
-        return self.telemetry.report_interval(i, int(c.param1))
+        return self.telemetry.report_interval(i, _as_int(c.param1))
 
     def _cmd_request_message(self, i: int, c: Command) -> int:
         # ArduPilot acks first and sends the message after it.

@@ -287,26 +287,54 @@ class Runner:
                 self.emit("resume", "resumed")
             elif c is Command.SKIP:
                 outcome = "skip"
-            elif c in (Command.LAND, Command.RTL):
-                ids = [s for s in req.sysids if s in self.sysids]
-                self.landed_ids.update(ids)
-                fleet = self.gcs.fleet.land if c is Command.LAND else self.gcs.fleet.rtl
-                self.gcs.stop_setpoints(ids)
+            else:
+                await self._take_out(req)
+        return outcome
+
+    async def _take_out(self, req: Request) -> None:
+        """LAND, RTL or DISARM selected vehicles: they leave the mission, the rest fly on."""
+        c = req.command
+        if c in (Command.LAND, Command.RTL):
+            ids = [s for s in req.sysids if s in self.sysids]
+            self.landed_ids.update(ids)
+            fleet = self.gcs.fleet.land if c is Command.LAND else self.gcs.fleet.rtl
+            self.gcs.stop_setpoints(ids)
+            res = await fleet(ids, check=False)
+            self.emit(
+                "vehicles_out",
+                f"{c.value} vehicles {ids}: {len(res.succeeded)} ok, failed {res.failed}",
+                sysids=ids,
+            )
+        elif c is Command.DISARM:
+            res = await self.gcs.fleet.disarm(list(req.sysids), force=req.force, check=False)
+            self.landed_ids.update(res.succeeded)  # a disarmed vehicle is out of the mission
+            self.emit(
+                "disarm",
+                f"disarm {list(req.sysids)}: ok {res.succeeded}, "
+                f"failed {[f'{s}: {res.errors[s]}' for s in res.failed]}",
+            )
+
+    async def _handle_requests_descending(self) -> None:
+        """While the swarm comes down: land/RTL (all or selected) and disarm still act;
+        the rest is answered, never silently dropped."""
+        while not self._requests.empty():
+            req = self._requests.get_nowait()
+            c = req.command
+            if c in (Command.LAND_ALL, Command.RTL_ALL):
+                ids = [s for s in self.sysids if s not in self.landed_ids]
+                fleet = self.gcs.fleet.land if c is Command.LAND_ALL else self.gcs.fleet.rtl
                 res = await fleet(ids, check=False)
                 self.emit(
-                    "vehicles_out",
-                    f"{c.value} vehicles {ids}: {len(res.succeeded)} ok, failed {res.failed}",
-                    sysids=ids,
+                    "descend",
+                    f"operator: {c.value}: sent to {len(res.succeeded)} "
+                    f"vehicles, failed {res.failed}",
                 )
-            elif c is Command.DISARM:
-                res = await self.gcs.fleet.disarm(list(req.sysids), force=req.force, check=False)
-                self.landed_ids.update(res.succeeded)  # a disarmed vehicle is out of the mission
+            elif c in (Command.LAND, Command.RTL, Command.DISARM):
+                await self._take_out(req)
+            else:
                 self.emit(
-                    "disarm",
-                    f"disarm {list(req.sysids)}: ok {res.succeeded}, "
-                    f"failed {[f'{s}: {res.errors[s]}' for s in res.failed]}",
+                    "ignored", f"operator: {c.value} ignored: the swarm is already coming down"
                 )
-        return outcome
 
     # ---- stages --------------------------------------------------------------------------
     async def _takeoff(self, stage: TakeoffStage) -> StageResult:
@@ -503,6 +531,7 @@ class Runner:
         self.emit("descend", f"{how} sent to {len(res.succeeded)} vehicles")
         start = self.now()
         while self.now() - start < timeout:
+            await self._handle_requests_descending()
             self._record_tick(self.positions(), None, descending=True)
             if self._landed_count() == len(self.sysids) - int(self.lost_mask().sum()):
                 self.emit("landed", f"all {self._landed_count()} vehicles landed and disarmed")
