@@ -238,6 +238,15 @@ class Runner:
             result = str(exc)
             self.emit("abort", f"mission ends early: {exc}; land all", reason=str(exc))
             await self._bring_down(self.mission.safety.end)
+        except Exception as exc:  # a bug must still bring the swarm down, and say so
+            result = f"internal error: {type(exc).__name__}: {exc}"
+            self.emit(
+                "abort",
+                f"mission ends early on an internal error ({result}); "
+                f"{self.mission.safety.end} all",
+                reason=result,
+            )
+            await self._bring_down(self.mission.safety.end)
         landed = self._landed_count()
         all_done = len(self.results) == len(self.mission.stages) and all(
             r.completed for r in self.results

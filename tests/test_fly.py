@@ -20,8 +20,12 @@ SPEEDUP = "4"
 
 def _fly(*args: str, timeout: float = 240.0, **kw) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-m", "swarmgcs", "fly", *args], capture_output=True, text=True,
-        timeout=timeout, cwd=ROOT, **kw,
+        [sys.executable, "-m", "swarmgcs", "fly", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        **kw,
     )
 
 
@@ -78,8 +82,16 @@ def test_the_flight_log_is_complete(paper_flight):
     assert kinds.get("GLOBAL_POSITION_INT", 0) > 20 * 100
     assert kinds.get("SET_POSITION_TARGET_GLOBAL_INT", 0) > 20 * 100
     assert kinds.get("HEARTBEAT", 0) > 20 * 10
-    for name in ("initial_positions", "assigned_paths", "formation_square", "formation_triangle",
-                 "transition_paths", "formation_error", "min_separation", "altitude"):
+    for name in (
+        "initial_positions",
+        "assigned_paths",
+        "formation_square",
+        "formation_triangle",
+        "transition_paths",
+        "formation_error",
+        "min_separation",
+        "altitude",
+    ):
         assert (flight / f"{name}.png").stat().st_size > 10_000, name
 
 
@@ -109,9 +121,22 @@ def test_a_bad_mission_exits_2_with_one_line_and_nothing_armed(tmp_path, old, ne
 @pytest.mark.timeout(300)
 def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
     proc = subprocess.Popen(
-        [sys.executable, "-m", "swarmgcs", "fly", str(MISSION), "--speedup", SPEEDUP,
-         "--log-dir", str(tmp_path), "--no-report"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+        [
+            sys.executable,
+            "-m",
+            "swarmgcs",
+            "fly",
+            str(MISSION),
+            "--speedup",
+            SPEEDUP,
+            "--log-dir",
+            str(tmp_path),
+            "--no-report",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        cwd=ROOT,
     )
     seen = []
     assert proc.stdout is not None
@@ -132,3 +157,47 @@ def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
     events = [e["kind"] for e in read_events(flight)]
     assert "abort" in events and events[-1] == "landed"
     assert read_record(flight).scalars["t"].size > 50
+
+
+@pytest.mark.timeout(180)
+def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeypatch):
+    """A bug in the law mid-formation: the runner says so and brings the swarm down."""
+    import asyncio
+    import io
+
+    from swarmgcs import control, mission
+    from swarmgcs.fly import EmbeddedSitl
+    from swarmgcs.link.gcs import GroundStation
+    from swarmgcs.runner import Runner
+
+    text = MISSION.read_text().replace("count = 20 ", "count = 4 ")
+    path = tmp_path / "small.toml"
+    path.write_text(text)
+    m = mission.load(path)
+    sitl = EmbeddedSitl(m, 4.0)
+    sitl.start(tmp_path / "sitl.log")
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("boom")
+
+    async def fly():
+        async with GroundStation(
+            sitl.urls,
+            origin=m.sitl.home,
+            heartbeat_period=0.25,
+            ardupilot_keepalive=0.25,
+            lost_timeout=1.25,
+        ) as gcs:
+            ids = await gcs.wait_ready(count=4, timeout=30, min_fix=3)
+            monkeypatch.setattr(control, "formation_velocity", broken)
+            runner = Runner(m, gcs, ids, speedup=4.0, out=io.StringIO())
+            return await runner.run(), runner.out.getvalue()
+
+    try:
+        summary, said = asyncio.run(fly())
+    finally:
+        sitl.stop()
+    assert summary["result"] == "internal error: RuntimeError: boom"
+    assert summary["landed"] == 4
+    assert [s["name"] for s in summary["stages"]] == ["takeoff"]
+    assert "internal error" in said and "all 4 vehicles landed and disarmed" in said
