@@ -199,26 +199,12 @@ def finish_sender(proc) -> dict:
 
 
 def free_block(n: int) -> int:
-    import random
+    from swarmgcs.link.ports import free_udp_block
 
     # below the kernel's ephemeral range, so the GCS's own sockets cannot take them
     with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
         low_eph = int(f.read().split()[0])
-    for _ in range(200):
-        p0 = random.randrange(10000, low_eph - n)
-        socks = []
-        try:
-            for p in range(p0, p0 + n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return p0
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port block")
+    return free_udp_block(n, low=10000, high=low_eph)
 
 
 # ============================================================== swarmgcs

@@ -42,6 +42,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from swarmgcs.link.ports import free_udp_block
+
 REPO = Path(__file__).resolve().parents[1]
 ASKED_HZ = 10.0
 LINE = re.compile(r"vehicle (\d+) sysid (\d+) udp \S+:(\d+) lat (\S+) lon (\S+) alt (\S+)")
@@ -49,23 +51,9 @@ GPI = mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
 ACK = mavlink.MAVLINK_MSG_ID_COMMAND_ACK
 
 
+
 def free_base(count: int) -> int:
-    rng = np.random.default_rng()
-    for _ in range(100):
-        base = int(rng.integers(20000, 60000 - count))
-        socks = []
-        try:
-            for p in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free ports")
+    return free_udp_block(count)
 
 
 def pin(cpu: int) -> None:

@@ -12,7 +12,6 @@ import argparse
 import asyncio
 import datetime as dt
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +20,7 @@ from pathlib import Path
 from swarmgcs import mission as mission_mod
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.link.gcs import GroundStation
+from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.urls import Scheme, parse_urls
 from swarmgcs.runner import Command, Request, Runner
 
@@ -63,21 +63,10 @@ def run(args: argparse.Namespace) -> int:
 
 def _free_udp_block(start: int, count: int) -> int:
     """The first base port >= start whose block of ``count`` UDP ports is free on 127.0.0.1."""
-    base = start
-    while base + count < 65000:
-        socks = []
-        try:
-            for port in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", port))
-            return base
-        except OSError:
-            base = port + 1
-        finally:
-            for s in socks:
-                s.close()
-    raise FlyError(f"no block of {count} free UDP ports on 127.0.0.1 above {start}")
+    try:
+        return free_udp_block(count, start)
+    except OSError as exc:
+        raise FlyError(str(exc)) from None
 
 
 def _die_with_parent() -> None:

@@ -22,7 +22,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import math
-import socket
 import threading
 import time
 from collections import Counter, defaultdict
@@ -529,24 +528,10 @@ class FakeFleet:
 def free_port_block(n: int, *, start: int = 20000, stop: int = 32000) -> list[int]:
     """n consecutive free UDP ports on 127.0.0.1 (bound then released; tests rebind them),
     below the kernel's ephemeral range so that no test's own socket takes them meanwhile."""
-    import random
+    from swarmgcs.link.ports import free_udp_block
 
-    rng = random.Random()
-    for _ in range(200):
-        p0 = rng.randrange(start, stop - n)
-        socks = []
-        try:
-            for p in range(p0, p0 + n):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return list(range(p0, p0 + n))
-    raise RuntimeError(f"no block of {n} free UDP ports")
+    base = free_udp_block(n, low=start, high=stop)
+    return list(range(base, base + n))
 
 
 class FleetThread:

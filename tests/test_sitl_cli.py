@@ -12,7 +12,6 @@ import collections
 import math
 import os
 import queue
-import random
 import re
 import signal
 import socket
@@ -29,6 +28,8 @@ import pymap3d  # an independent geodesy for the assertions
 import pytest
 from pymavlink import mavutil
 
+from swarmgcs.link.ports import free_udp_block
+
 REPO = Path(__file__).resolve().parents[1]
 M = mavutil.mavlink
 VEHICLE_LINE = re.compile(
@@ -39,21 +40,7 @@ VEHICLE_LINE = re.compile(
 
 def free_base_port(count: int) -> int:
     """A random base port with ``count`` consecutive free UDP ports on 127.0.0.1."""
-    for _ in range(200):
-        base = random.randrange(20000, 60000 - count)
-        socks = []
-        try:
-            for p in range(base, base + count):
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    raise RuntimeError("no free port range")
+    return free_udp_block(count)
 
 
 class SitlProcess:
