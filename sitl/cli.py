@@ -1,8 +1,9 @@
-"""``python -m sitl`` (and ``swarmgcs sitl``): N simulated ArduPilot copters on UDP.
+"""``python -m sitl`` (and ``swarmgcs sitl``): N simulated ArduPilot copters on UDP or TCP.
 
-Parses the options, places the vehicles, builds the world, the fleet and the
-link, prints one line per vehicle, then serves until SIGINT or SIGTERM and
-exits 0. Bad options give one line on stderr and exit 2; a runtime failure (a
+Parses the options, places the vehicles, loads their saved parameters
+(``--state-dir``), builds the world, the fleet and the link, prints one line per
+vehicle, then serves until SIGINT or SIGTERM and exits 0. Bad options (and a
+corrupt state file) give one line on stderr and exit 2; a runtime failure (a
 port already taken) one line and exit 1; never a traceback.
 """
 
@@ -23,8 +24,17 @@ import numpy as np
 from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
 from sitl.params import AirframeError, load_airframe
-from sitl.server import LinkError, Server, SharedPort, VehiclePorts, parse_udp_url
-from sitl.vehicle import Fleet
+from sitl.paramstore import ParamStore, StateError
+from sitl.server import (
+    Link,
+    LinkError,
+    Server,
+    SharedPort,
+    TcpVehiclePorts,
+    VehiclePorts,
+    parse_udp_url,
+)
+from sitl.vehicle import PARAM_INDEX, PARAMS, Fleet
 from sitl.world import World
 
 DEFAULT_HOME = (-35.363262, 149.165237, 584.0)
@@ -32,6 +42,9 @@ DEFAULT_HOME = (-35.363262, 149.165237, 584.0)
 DEFAULT_BASE_PORT = 14541
 MAX_SHARED_VEHICLES = 250
 """System ids 1-250 are vehicles; 255 is the ground station."""
+MAX_PORT = 65535
+SYSID_PARAM = "SYSID_THISMAV"
+"""Read at boot: a saved value is the vehicle's system id after a restart, as ArduPilot."""
 PROG = "sitl"
 
 
@@ -88,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="vehicle i (1-based) listens on BASE_PORT + i - 1 (default %(default)s)",
     )
     p.add_argument(
+        "--tcp",
+        action="store_true",
+        help="listen on TCP instead of UDP (as ArduPilot SITL): one client per vehicle at "
+        "a time, a new one replaces the old",
+    )
+    p.add_argument(
         "--host",
         default="127.0.0.1",
         help="address the vehicle ports listen on (default %(default)s)",
@@ -133,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="URL",
         help="udpout:HOST:PORT or udpin:HOST:PORT: all vehicles on one link",
+    )
+    p.add_argument(
+        "--state-dir",
+        default=None,
+        metavar="DIR",
+        help="keep the parameters each vehicle is sent (PARAM_SET) in DIR/vehicle-<i>.json "
+        "(i from 0) and load them at start, as ArduPilot SITL's eeprom.bin",
     )
     p.add_argument(
         "--airframe",
@@ -211,6 +237,8 @@ class Sim:
     fleet: Fleet
     server: Server
     ltp: LocalTangentPlane
+    store: ParamStore | None = None
+    """The --state-dir parameters, if any."""
 
 
 def system_ids(count: int) -> list[int]:
@@ -224,10 +252,13 @@ def build(args: argparse.Namespace) -> Sim:
         raise UsageError("--count must be at least 1")
     if args.seed < 0:
         raise UsageError("--seed must be zero or more")
+    if args.tcp and args.gcs is not None:
+        raise UsageError("--tcp and --gcs cannot be used together (--gcs is one UDP link)")
     if args.gcs is None:
         last = args.base_port + args.count - 1
-        if args.base_port < 1 or last > 65535:
-            raise UsageError(f"ports {args.base_port}..{last} are not all valid UDP ports")
+        if args.base_port < 1 or last > MAX_PORT:
+            kind = "TCP" if args.tcp else "UDP"
+            raise UsageError(f"ports {args.base_port}..{last} are not all valid {kind} ports")
     else:
         try:
             parse_udp_url(args.gcs)
@@ -247,18 +278,69 @@ def build(args: argparse.Namespace) -> Sim:
         xy = layout_positions(args.count, args.layout, spread, args.min_separation, rng)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    store, saved = _load_state(args.state_dir, args.count)
+    sysids = boot_sysids(system_ids(args.count), saved)
+    if args.gcs is not None and len(set(sysids)) != len(sysids):
+        raise UsageError(
+            f"--gcs tells vehicles apart by system id, but {SYSID_PARAM} saved in "
+            f"{args.state_dir} gives two vehicles the same"
+        )
     positions = np.column_stack([xy, np.zeros(args.count)])
     north = np.full(args.count, np.pi / 2.0)  # heading north, as a SITL copter boots
     world = World(frame, positions, north, rng=rng, gps=GpsNoise() if args.gps_noise else None)
     ltp = LocalTangentPlane(*args.home)
-    fleet = Fleet(world, ltp, system_ids(args.count), unix_epoch_s=time.time())
-    link = (
-        VehiclePorts(fleet, args.host, args.base_port)
-        if args.gcs is None
-        else SharedPort(fleet, args.gcs)
-    )
-    server = Server(fleet, link, speedup=args.speedup)
-    return Sim(world, fleet, server, ltp)
+    fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time())
+    if store is not None:
+        _restore(fleet, store, saved)
+    server = Server(fleet, _link(fleet, args), speedup=args.speedup)
+    return Sim(world, fleet, server, ltp, store)
+
+
+def _link(fleet: Fleet, args: argparse.Namespace) -> Link:
+    """The transport the options ask for (its sockets are bound here)."""
+    if args.gcs is not None:
+        return SharedPort(fleet, args.gcs)
+    if args.tcp:
+        return TcpVehiclePorts(fleet, args.host, args.base_port)
+    return VehiclePorts(fleet, args.host, args.base_port)
+
+
+def _load_state(directory: str | None, count: int) -> tuple[ParamStore | None, list[dict]]:
+    """The --state-dir store and each vehicle's saved parameters (none without it)."""
+    if directory is None:
+        return None, [{} for _ in range(count)]
+    try:
+        store = ParamStore(directory)
+        return store, [store.load(i) for i in range(count)]
+    except StateError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def boot_sysids(default: list[int], saved: list[dict[str, float]]) -> list[int]:
+    """System ids at boot: a valid saved SYSID_THISMAV replaces vehicle i's default."""
+    valid = PARAMS[PARAM_INDEX[SYSID_PARAM]].valid
+    out = []
+    for d, values in zip(default, saved, strict=True):
+        v = values.get(SYSID_PARAM)
+        out.append(round(v) if v is not None and valid(round(v)) else d)
+    return out
+
+
+def _restore(fleet: Fleet, store: ParamStore, saved: list[dict[str, float]]) -> None:
+    """Apply the saved parameters as PARAM_SET would, then save every later PARAM_SET.
+
+    An entry this SITL does not have, or a value it refuses, is skipped with a
+    one-line warning (the file keeps it).
+    """
+    for i, values in enumerate(saved):
+        for name, value in values.items():
+            if not fleet.set_param(i, name, value):
+                print(
+                    f"{PROG}: warning: {store.path(i)}: {name} = {value:g} ignored "
+                    "(no such parameter, or out of range)",
+                    file=sys.stderr,
+                )
+    fleet.on_param_set = store.record
 
 
 def _raise_fd_limit(need: int) -> None:
@@ -271,10 +353,11 @@ def _raise_fd_limit(need: int) -> None:
 
 def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
     lat, lon, alt = sim.ltp.enu_to_geodetic(sim.world.position_enu)
+    kept = f", parameters kept in {sim.store.directory}" if sim.store is not None else ""
     print(
         f"{PROG}: {sim.fleet.n} vehicles, airframe {sim.world.frame.name}, home "
         f"{args.home[0]:.7f},{args.home[1]:.7f},{args.home[2]:.2f}, layout {args.layout}, "
-        f"seed {args.seed}, speedup {args.speedup:g}",
+        f"seed {args.seed}, speedup {args.speedup:g}{kept}",
         flush=False,
     )
     link = sim.server.link
@@ -286,20 +369,29 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
             f"lat {lat[i]:.7f} lon {lon[i]:.7f} alt {alt[i]:.2f} east {e:.2f} north {n:.2f}"
         )
     print("\n".join(lines))
-    print(f"{PROG}: ready, Ctrl-C to stop", flush=True)
+    if link.kind == "tcp":
+        last = args.base_port + sim.fleet.n - 1
+        where = f"tcp {args.host}:{args.base_port}-{last}, one client per vehicle"
+        print(f"{PROG}: ready on {where}, Ctrl-C to stop", flush=True)
+    else:
+        print(f"{PROG}: ready, Ctrl-C to stop", flush=True)
 
 
 def _summary(sim: Sim) -> str:
     st = sim.server.stats
     t = sim.fleet.totals()
-    ls = sim.server.link.stats
+    link = sim.server.link
+    ls = link.stats
+    tcp = link.kind == "tcp"
+    rx_unit, tx_unit = ("reads", "writes") if tcp else ("datagrams", "datagrams")
+    clients = f"; {ls.connections} tcp clients, {ls.dropped_frames} frames dropped" if tcp else ""
     return (
         f"{PROG}: stopped at {sim.world.time_s:.2f} s simulated in {st.wall_s:.2f} s wall "
-        f"(x{st.ratio:.2f}, cpu {st.cpu_s:.2f} s); rx {ls.datagrams_in} datagrams, "
+        f"(x{st.ratio:.2f}, cpu {st.cpu_s:.2f} s); rx {ls.datagrams_in} {rx_unit}, "
         f"{t['rx_messages']} handled, {t['rx_bad']} bad, "
         f"{t['rx_misaddressed'] + ls.misaddressed} misaddressed, {t['rx_unhandled']} unhandled, "
-        f"{t['rx_ignored']} ignored; tx {ls.datagrams_out} datagrams, "
-        f"{ls.send_errors} send errors"
+        f"{t['rx_ignored']} ignored; tx {ls.datagrams_out} {tx_unit}, "
+        f"{ls.send_errors} send errors{clients}"
     )
 
 
@@ -367,7 +459,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.set_wakeup_fd(wake_w, warn_on_full_buffer=False)
     try:
         args = build_parser().parse_args(argv)
-        _raise_fd_limit(args.count)
+        _raise_fd_limit(args.count * (2 if args.tcp else 1))  # TCP: a listener and a client
         sim = build(args)
     except UsageError as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)

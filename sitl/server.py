@@ -1,4 +1,4 @@
-"""Hosts N simulated vehicles behind MAVLink over UDP, and owns the simulation clock.
+"""Hosts N simulated vehicles behind MAVLink over UDP or TCP, and owns the simulation clock.
 
 One process, one thread, one ``select.epoll`` loop:
 
@@ -8,18 +8,25 @@ One process, one thread, one ``select.epoll`` loop:
   :class:`SharedPort` puts all vehicles behind one socket (``--gcs udpout:`` or
   ``udpin:``), told apart by system id as on a real telemetry network; inbound
   messages are routed by ``target_system`` (0 or none: every vehicle).
+  :class:`TcpVehiclePorts` (``--tcp``) is ArduPilot SITL's way: vehicle i
+  listens on TCP ``host:base_port + i`` for one client at a time (pymavlink's
+  ``tcp:host:port``); a new client replaces the old one, and after a client
+  leaves the vehicle waits for the next. Listening and client sockets are all
+  non-blocking and in the same epoll; the link registers clients as they come.
 * **Decoding.** Each datagram is parsed on its own by a pymavlink parser
   (``parse_buffer``; a frame cut off at the end of a datagram is counted and
   dropped, never glued to the next datagram); bad frames, foreign or unknown
-  messages are counted and ignored. A socket is read at most ``MAX_BURST``
-  datagrams per round, so a flood on one vehicle cannot starve the others or
-  the clock.
+  messages are counted and ignored. TCP is a byte stream instead: each client
+  has one parser that keeps its buffer between reads (:func:`parse_stream`), so
+  a frame split across reads is reassembled. A socket is read at most
+  ``MAX_BURST`` times per round, so a flood on one vehicle cannot starve the
+  others or the clock.
 * **Clock.** Simulated time advances in ticks of ``tick_s`` (10 ms: four 400 Hz
   physics steps), against an absolute wall-clock deadline ``t0 + k tick_s /
   speedup`` that does not drift. Each tick: queued guided targets become
   setpoints, the world steps, the vehicles' mode logic runs, due telemetry is
   encoded, and every vehicle's outbox goes out as one datagram (more if it is
-  long). If the process cannot keep up it runs as fast as it can; after
+  long), or one TCP write. If the process cannot keep up it runs as fast as it can; after
   ``max_lag_s`` behind it stops trying to catch up (simulated time then runs
   slower than asked; :class:`Stats` says by how much).
 
@@ -34,6 +41,7 @@ leak and shutdown is closing the sockets.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import socket
@@ -53,6 +61,10 @@ MAX_BURST = 64
 """Datagrams read from one socket per poll round."""
 RECV_SIZE = 65535
 SOCKET_BUFFER = 1 << 20
+TCP_BACKLOG = 4
+"""Connections a vehicle's listening socket queues (the newest one accepted wins)."""
+MAX_TCP_PENDING = 1 << 20
+"""bytes: written to a TCP client that does not read; past it, whole new frames are dropped."""
 
 
 class LinkError(OSError):
@@ -71,10 +83,7 @@ def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list, int]:
     The parser starts clean for each datagram: MAVLink over UDP puts whole frames
     in a datagram, so leftover bytes are a truncated frame, not the start of one.
     """
-    parser.buf = bytearray()
-    parser.buf_index = 0
-    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
-    parser.have_prefix_error = False
+    _reset(parser)
     try:
         msgs = parser.parse_buffer(data) or []
     except Exception:  # the parser must never take the process down
@@ -84,6 +93,29 @@ def parse_datagram(parser: mavlink.MAVLink, data: bytes) -> tuple[list, int]:
     if parser.buf_len() > 0:
         bad += 1
     return good, bad
+
+
+def parse_stream(parser: mavlink.MAVLink, data: bytes) -> tuple[list, int]:
+    """The next bytes of a stream (TCP) -> (decoded messages, number of bad frames).
+
+    Unlike :func:`parse_datagram` the parser keeps what it holds: the start of a
+    frame waits in its buffer for the rest, whatever the read boundaries.
+    """
+    try:
+        msgs = parser.parse_buffer(data) or []
+    except Exception:  # the parser must never take the process down: resynchronise
+        _reset(parser)
+        return [], 1
+    good = [m for m in msgs if not isinstance(m, mavlink.MAVLink_bad_data)]
+    return good, len(msgs) - len(good)
+
+
+def _reset(parser: mavlink.MAVLink) -> None:
+    """Empty a parser's buffer, as a fresh one."""
+    parser.buf = bytearray()
+    parser.buf_index = 0
+    parser.expected_length = mavlink.HEADER_LEN_V1 + 2
+    parser.have_prefix_error = False
 
 
 _reported: set[str] = set()
@@ -131,24 +163,51 @@ def _udp_socket(host: str, port: int) -> socket.socket:
     return s
 
 
+def _tcp_listener(host: str, port: int) -> socket.socket:
+    """A non-blocking TCP socket listening on host:port (LinkError if it cannot)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # restart on the same port
+        s.bind((host, port))
+        s.listen(TCP_BACKLOG)
+    except OSError as exc:
+        s.close()
+        raise LinkError(exc.errno, f"cannot listen on {host}:{port}: {exc.strerror}") from None
+    s.setblocking(False)
+    return s
+
+
 @dataclass
 class LinkStats:
     datagrams_in: int = 0
+    """Datagrams received (TCP: reads)."""
     datagrams_out: int = 0
+    """Datagrams sent (TCP: writes)."""
     bytes_in: int = 0
     bytes_out: int = 0
     send_errors: int = 0
     misaddressed: int = 0
     """Messages on the shared link for a system id no vehicle has."""
+    connections: int = 0
+    """TCP clients accepted."""
+    dropped_frames: int = 0
+    """TCP frames not sent because the client had MAX_TCP_PENDING bytes unread."""
 
 
 class Link:
     """What the server needs of a transport."""
 
     stats: LinkStats
+    kind = "udp"
+    """The transport, for the start-up and summary lines."""
 
     def filenos(self) -> list[int]:
+        """The sockets to poll from the start."""
         raise NotImplementedError
+
+    def attach(self, poller: select.epoll | None) -> None:
+        """The server's epoll while it runs (None after): a link whose sockets come and go
+        (TCP clients) registers them there. Others need nothing."""
 
     def read(self, fd: int) -> None:
         """Drain up to MAX_BURST datagrams of socket ``fd`` into the fleet."""
@@ -239,6 +298,173 @@ class VehiclePorts(Link):
         for s in self.socks:
             s.close()
         self.socks = []
+
+
+class TcpVehiclePorts(Link):
+    """Vehicle i listens on TCP ``host:base_port + i`` for one client at a time.
+
+    As ArduPilot SITL's serial0: a client that connects replaces the one before
+    (which is closed); when the client leaves, the vehicle waits for the next,
+    telemetry going nowhere meanwhile. Inbound bytes are a stream: each client
+    gets its own parser, which keeps a partial frame until the rest arrives.
+    Outbound frames of a tick go out in one write; what the socket does not
+    take waits (at most MAX_TCP_PENDING bytes, then whole new frames are dropped,
+    so the stream always stays made of whole frames) and is retried each flush.
+    """
+
+    kind = "tcp"
+
+    def __init__(self, fleet: Fleet, host: str, base_port: int) -> None:
+        self.fleet = fleet
+        self.host = host
+        self.base_port = base_port
+        self.stats = LinkStats()
+        self.clients: list[socket.socket | None] = [None] * fleet.n
+        self.row_of_client: dict[int, int] = {}
+        self.parsers: list[mavlink.MAVLink | None] = [None] * fleet.n
+        self.pending = [bytearray() for _ in range(fleet.n)]
+        """Per vehicle: bytes of whole frames its client has not taken yet."""
+        self.backlog: set[int] = set()
+        """Rows with pending bytes."""
+        self.poller: select.epoll | None = None
+        self.listeners: list[socket.socket] = []
+        try:
+            for i in range(fleet.n):
+                self.listeners.append(_tcp_listener(host, base_port + i))
+        except LinkError:
+            self.close()
+            raise
+        self.row_of_listener = {s.fileno(): i for i, s in enumerate(self.listeners)}
+
+    def filenos(self) -> list[int]:
+        return list(self.row_of_listener)
+
+    def attach(self, poller: select.epoll | None) -> None:
+        self.poller = poller
+        if poller is not None:
+            for fd in self.row_of_client:
+                poller.register(fd, select.EPOLLIN)
+
+    def describe(self, i: int) -> str:
+        return f"tcp {self.host}:{self.base_port + i}"
+
+    def read(self, fd: int) -> None:
+        i = self.row_of_listener.get(fd)
+        if i is not None:
+            self._accept(i)
+            return
+        i = self.row_of_client.get(fd)
+        if i is not None:  # else a client dropped earlier in this poll round
+            self._receive(i)
+
+    def _accept(self, i: int) -> None:
+        """Take the newest waiting connection of vehicle i; it replaces the current client."""
+        conn = None
+        for _ in range(TCP_BACKLOG):
+            try:
+                new, _addr = self.listeners[i].accept()
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:  # e.g. ECONNABORTED: that one gave up while queued
+                continue
+            if conn is not None:
+                conn.close()
+            conn = new
+        if conn is None:
+            return
+        self._drop(i)
+        conn.setblocking(False)
+        conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self.clients[i] = conn
+        self.row_of_client[conn.fileno()] = i
+        self.parsers[i] = _parser()
+        self.stats.connections += 1
+        if self.poller is not None:
+            self.poller.register(conn.fileno(), select.EPOLLIN)
+
+    def _receive(self, i: int) -> None:
+        """Read what vehicle i's client sent (at most MAX_BURST reads) into the fleet."""
+        sock, parser, fleet, stats = self.clients[i], self.parsers[i], self.fleet, self.stats
+        for _ in range(MAX_BURST):
+            try:
+                data = sock.recv(RECV_SIZE)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # reset by the peer
+                self._drop(i)
+                return
+            if not data:  # the client closed its end
+                self._drop(i)
+                return
+            stats.datagrams_in += 1
+            stats.bytes_in += len(data)
+            msgs, bad = parse_stream(parser, data)
+            if bad:
+                fleet.counters["rx_bad"][i] += bad
+            for m in msgs:
+                _handle(fleet, i, m)
+
+    def _drop(self, i: int) -> None:
+        """Close vehicle i's client, if it has one; the vehicle waits for the next."""
+        sock = self.clients[i]
+        if sock is None:
+            return
+        fd = sock.fileno()
+        if self.poller is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self.poller.unregister(fd)
+        self.row_of_client.pop(fd, None)
+        sock.close()
+        self.clients[i] = None
+        self.parsers[i] = None
+        self.pending[i].clear()
+        self.backlog.discard(i)
+
+    def flush(self) -> None:
+        fleet = self.fleet
+        for i in fleet.dirty:
+            box = fleet.outbox[i].frames
+            if self.clients[i] is not None:
+                self._queue(i, box)
+            box.clear()
+        fleet.dirty.clear()
+        for i in list(self.backlog):
+            self._write(i)
+
+    def _queue(self, i: int, frames: list[bytes]) -> None:
+        """Append whole frames to vehicle i's pending bytes, while they fit."""
+        buf = self.pending[i]
+        for fr in frames:
+            if len(buf) + len(fr) > MAX_TCP_PENDING:
+                self.stats.dropped_frames += 1
+            else:
+                buf += fr
+        if buf:
+            self.backlog.add(i)
+
+    def _write(self, i: int) -> None:
+        """Send as much of vehicle i's pending bytes as its socket takes."""
+        sock, buf = self.clients[i], self.pending[i]
+        try:
+            sent = sock.send(buf)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:  # the client is gone (EPIPE, ECONNRESET)
+            self.stats.send_errors += 1
+            self._drop(i)
+            return
+        self.stats.datagrams_out += 1
+        self.stats.bytes_out += sent
+        del buf[:sent]
+        if not buf:
+            self.backlog.discard(i)
+
+    def close(self) -> None:
+        for i in range(len(self.clients)):
+            self._drop(i)
+        for s in self.listeners:
+            s.close()
+        self.listeners = []
 
 
 class SharedPort(Link):
@@ -414,8 +640,10 @@ class Server:
                 ep.register(fd, select.EPOLLIN)
             for fd in wakeup_fds:
                 ep.register(fd, select.EPOLLIN)
+            self.link.attach(ep)
             return self._loop(ep, should_stop, stats_every_s, on_stats, set(wakeup_fds))
         finally:
+            self.link.attach(None)
             ep.close()
 
     def _loop(self, ep, should_stop, stats_every_s, on_stats, wakeups) -> Stats:

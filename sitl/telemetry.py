@@ -264,6 +264,8 @@ class Telemetry:
             )
 
     def _sys_status(self, rows: np.ndarray, now: float) -> None:
+        """As ArduPilot: MAV_SYS_STATUS_PREARM_CHECK is present and enabled on every vehicle
+        and healthy where its pre-arm checks pass (``Fleet.prearm_ok``); GPS likewise."""
         f = self.fleet
         health = np.full(rows.size, SENSORS_PRESENT, dtype=np.int64)
         health &= ~np.where(f.gps_ok()[rows], 0, M.MAV_SYS_STATUS_SENSOR_GPS)

@@ -11,8 +11,9 @@ target kind, failsafe timers, battery, parameters). Two kinds of work:
   (:meth:`Fleet.apply_targets`), because the physics only moves at ticks anyway.
 * Mode logic (:meth:`Fleet.tick`, once per server tick, e.g. 100 Hz): take-off
   completion, the guided setpoint timeout, landing descent, RTL stages,
-  touchdown, auto-disarm, the GCS failsafe, the battery. Vectorised over rows;
-  Python runs per vehicle only on the rare rows where an event happens.
+  touchdown, auto-disarm, the battery; the GCS failsafe check at ArduCopter's
+  3 Hz. Vectorised over rows; Python runs per vehicle only on the rare rows where
+  an event happens.
 
 The physics stays batched in the World; the Fleet only writes
 ``world.setpoints`` and ``world.motors``. Everything runs on simulated time,
@@ -56,6 +57,22 @@ TOUCHDOWN_GRACE_S = 1.5
 """s: the land detector is not trusted this soon after a take-off starts."""
 MAX_TEXT = 50
 """STATUSTEXT.text is char[50]."""
+FS_GCS_CHECK_HZ = 3.0
+"""Hz: ArduCopter checks the GCS failsafe in three_hz_loop (failsafe_gcs_check)."""
+FS_GCS_CHECK_PERIOD_S = 1.0 / FS_GCS_CHECK_HZ
+"""s: the check runs when simulated time crosses a multiple of this."""
+_SLOT_EPS = 1e-9
+"""Slack (in periods) so that a time on a boundary, in floating point, counts as on it."""
+
+# STATUSTEXTs of refused arming (severity CRITICAL), before the COMMAND_ACK.
+TEXT_MODE_NOT_ARMABLE = "Arm: Mode not armable"
+TEXT_NEED_FIX = "PreArm: Need 3D Fix"
+TEXT_NEED_POSITION = "Arm: Need Position Estimate"
+"""The mandatory check (still made on a forced arm) of a mode that needs a position."""
+TEXT_GCS_FAILSAFE_ON = "Arm: GCS failsafe on"
+"""AP_Arming_Copter::gcs_failsafe_check while failsafe_gcs is set."""
+TEXT_BATTERY_LOW = "Arm: Battery 1 below minimum arming voltage"
+"""AP_BattMonitor's arming check: battery voltage below BATT_ARM_VOLT."""
 
 # Battery: ideal momentum theory for the rotors (T^1.5 / sqrt(2 rho A)) over an
 # efficiency, plus the avionics; a 3S LiPo with a linear discharge curve.
@@ -219,10 +236,20 @@ PARAMS: tuple[Param, ...] = (
     _P("CSC_YAW_KP", _F, lambda f: f.cascade.yaw.kp, "1/s^2 yaw kp", _between(0, 500)),
     _P("CSC_YAW_KD", _F, lambda f: f.cascade.yaw.kd, "1/s yaw kd", _open_closed(0, 100)),
     _P("BATT_CAPACITY", _I32, _const(5000.0), "mAh of the battery", _positive),
+    _P("BATT_ARM_VOLT", _F, _const(0.0), "V: pre-arm check, battery at least this (0: off)",
+       _non_negative),
     _P("SIM_GPS_DISABLE", _I8, _const(0.0), "1: the simulated GPS has no fix", _between(0, 1)),
 )
 # fmt: on
 PARAM_INDEX = {p.name: k for k, p in enumerate(PARAMS)}
+PARAM_ALIASES: dict[str, str] = {
+    "MAV_SYSID": "SYSID_THISMAV",
+    "MAV_GCS_SYSID": "SYSID_MYGCS",
+}
+"""ArduPilot 4.7's names -> the pre-4.7 names above. PARAMS (and so PARAM_REQUEST_LIST)
+keeps the old names; PARAM_REQUEST_READ and PARAM_SET by the new name read and set the
+same value, and the PARAM_VALUE reply carries the name that was asked for."""
+_PARAM_LOOKUP = PARAM_INDEX | {new: PARAM_INDEX[old] for new, old in PARAM_ALIASES.items()}
 _CASCADE_PARAMS = frozenset(
     {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "ANGLE_MAX"}
     | {p.name for p in PARAMS if p.name.startswith("CSC_")}
@@ -323,6 +350,9 @@ class Fleet:
         self.gcs_seen = np.full(n, -np.inf)
         """(N,) s: last HEARTBEAT from SYSID_MYGCS (-inf: never, so no failsafe yet)."""
         self.failsafe_gcs = np.zeros(n, dtype=bool)
+        """(N,) bool: in the GCS failsafe (set and cleared only by the 3 Hz check)."""
+        self._failsafe_slot = self._check_slot(world.time_s)
+        """The last FS_GCS_CHECK_PERIOD_S slot of simulated time the check ran in."""
         self.speed_override = np.full((n, 3), np.nan)
         """(N, 3) m/s: DO_CHANGE_SPEED's horizontal, up, down limits (NaN: the parameters)."""
         self.battery_used_mah = np.zeros(n)
@@ -344,6 +374,9 @@ class Fleet:
         }
         """Per vehicle: messages handled, bad frames, wrongly addressed, unhandled, ignored."""
 
+        self.on_param_set: Callable[[int, str, float], object] | None = None
+        """Called (row, name under PARAMS, value) for every value a PARAM_SET made current
+        (the --state-dir store listens here)."""
         self._after_ack: list[Callable[[], object]] = []
         """Replies that go out after the COMMAND_ACK of the command that asked for them."""
         self._pending_global: list[tuple] = []
@@ -394,9 +427,31 @@ class Fleet:
         return self.armed & (self.landed_state != _ON_GROUND)
 
     def prearm_ok(self) -> np.ndarray:
-        """(N,) bool: the pre-arm checks of each vehicle's current mode pass (GPS if needed)."""
+        """(N,) bool: ArduCopter's pre-arm checks pass (the SYS_STATUS PREARM_CHECK health).
+
+        They are: a GPS fix if the current mode needs one, no GCS failsafe
+        (AP_Arming_Copter::gcs_failsafe_check), and the battery at or above
+        BATT_ARM_VOLT when that is set. An armed vehicle passes: ArduCopter stops
+        running them once armed.
+        """
         needs_gps = np.isin(self.mode, [int(m) for m, s in MODES.items() if s.requires_gps])
-        return self.gps_ok() | ~needs_gps
+        gps = self.gps_ok() | ~needs_gps
+        return self.armed | (gps & ~self.failsafe_gcs & ~self.battery_below_arming())
+
+    def prearm_failures(self, i: int) -> list[str]:
+        """STATUSTEXTs of vehicle i's failing pre-arm checks that a forced arm skips, in
+        ArduCopter's order; all of them, as run_pre_arm_checks reports every failure."""
+        failures = []
+        if self.failsafe_gcs[i]:
+            failures.append(TEXT_GCS_FAILSAFE_ON)
+        if self.battery_below_arming()[i]:
+            failures.append(TEXT_BATTERY_LOW)
+        return failures
+
+    def battery_below_arming(self) -> np.ndarray:
+        """(N,) bool: BATT_ARM_VOLT (V) is set (> 0) and the battery voltage is below it."""
+        limit = self.params["BATT_ARM_VOLT"]
+        return (limit > 0.0) & (self.battery_voltage() < limit)
 
     def landing_rows(self) -> np.ndarray:
         """(N,) bool: in a landing descent (LAND, or the last stage of RTL)."""
@@ -514,25 +569,27 @@ class Fleet:
         return UNSUPPORTED
 
     def arm(self, i: int, *, force: bool = False) -> int:
-        """Arm vehicle i as ArduPilot would: the mode must allow it and, if it needs one, a fix."""
+        """Arm vehicle i as ArduPilot would: the mode must allow it and, if it needs one, a
+        fix; then the pre-arm checks (:meth:`prearm_failures`), which ``force`` (param2
+        2989) skips. Every failing check sends its STATUSTEXT before the FAILED ack."""
         if self.armed[i]:
             return ACCEPTED
         spec = MODES[Mode(int(self.mode[i]))]
         if not spec.allows_arming:
-            self.text(i, SEVERITY_CRITICAL, "Arm: Mode not armable")
+            self.text(i, SEVERITY_CRITICAL, TEXT_MODE_NOT_ARMABLE)
             return FAILED
         if spec.requires_gps and not self.gps_ok()[i]:
             # Mandatory for a mode that needs a position, so the force value does not help.
-            self.text(
-                i,
-                SEVERITY_CRITICAL,
-                "Arm: Need Position Estimate" if force else "PreArm: Need 3D Fix",
-            )
+            self.text(i, SEVERITY_CRITICAL, TEXT_NEED_POSITION if force else TEXT_NEED_FIX)
+            return FAILED
+        failures = [] if force else self.prearm_failures(i)
+        for text in failures:
+            self.text(i, SEVERITY_CRITICAL, text)
+        if failures:
             return FAILED
         now = self.now
         self.armed[i] = True
         self.epoch[i] += 1
-        self.failsafe_gcs[i] = False
         if self.world.on_ground[i]:
             self.world.motors[i] = _M_IDLE
             self.landed_state[i] = _ON_GROUND
@@ -932,10 +989,11 @@ class Fleet:
         self.landed_state[rows[self.landed_state[rows] == _TAKEOFF]] = _IN_AIR
 
     # ---- parameters ------------------------------------------------------------------------
-    def _send_param(self, i: int, k: int) -> None:
+    def _send_param(self, i: int, k: int, name: str | None = None) -> None:
+        """PARAM_VALUE of parameter k, under ``name`` (an alias asked for) or its own."""
         p = PARAMS[k]
         self.mav[i].param_value_send(
-            p.name.encode(), float(self.params[p.name][i]), p.kind, len(PARAMS), k
+            (name or p.name).encode(), float(self.params[p.name][i]), p.kind, len(PARAMS), k
         )
 
     def _on_param_request_list(self, i: int, msg) -> None:
@@ -943,27 +1001,42 @@ class Fleet:
             self._send_param(i, k)
 
     def _on_param_request_read(self, i: int, msg) -> None:
-        k = msg.param_index if msg.param_index >= 0 else PARAM_INDEX.get(msg.param_id, -1)
+        if msg.param_index >= 0:
+            k, name = msg.param_index, None
+        else:
+            k, name = _PARAM_LOOKUP.get(msg.param_id, -1), msg.param_id
         if 0 <= k < len(PARAMS):
-            self._send_param(i, k)
+            self._send_param(i, k, name)
         else:
             self.counters["rx_ignored"][i] += 1
 
     def _on_param_set(self, i: int, msg) -> None:
-        k = PARAM_INDEX.get(msg.param_id)
+        k = _PARAM_LOOKUP.get(msg.param_id)
         if k is None:
             self.counters["rx_ignored"][i] += 1
             return  # ArduPilot does not answer a set of a parameter it does not have
+        name = PARAMS[k].name
+        if self.set_param(i, name, float(msg.param_value)) and self.on_param_set is not None:
+            self.on_param_set(i, name, float(self.params[name][i]))
+        # Answer with the value now in force (unchanged if the new one was refused).
+        self._send_param(i, k, msg.param_id)
+
+    def set_param(self, i: int, name: str, value: float) -> bool:
+        """Make ``value`` vehicle i's parameter ``name`` (or a 4.7 alias) as PARAM_SET does:
+        integer types rounded, checked against the parameter's range, cascade gains and
+        limits applied. False (nothing changes) for an unknown name or a refused value."""
+        k = _PARAM_LOOKUP.get(name)
+        if k is None:
+            return False
         p = PARAMS[k]
-        value = float(msg.param_value)
         if p.kind in _INT_LIMITS and math.isfinite(value):
             value = float(round(value))
-        if math.isfinite(value) and p.valid(value):
-            self.params[p.name][i] = value
-            if p.name in _CASCADE_PARAMS:
-                self._apply_cascade_params(i)
-        # Answer with the value now in force (unchanged if the new one was refused).
-        self._send_param(i, k)
+        if not (math.isfinite(value) and p.valid(value)):
+            return False
+        self.params[p.name][i] = value
+        if p.name in _CASCADE_PARAMS:
+            self._apply_cascade_params(i)
+        return True
 
     def _apply_cascade_params(self, i: int) -> None:
         """Vehicle i's cascade gains, tilt and speed limits from its parameters."""
@@ -998,9 +1071,23 @@ class Fleet:
             self._tick_descents(now, flying, landing)
             self._tick_touchdown(now, landing)
             self._tick_auto_disarm(now)
-        if self.failsafe_gcs.any() or (self.params["FS_GCS_ENABLE"] > 0).any():
+        if self._failsafe_check_due(now):
             self._tick_failsafe(now)
         self._tick_battery(dt)
+
+    @staticmethod
+    def _check_slot(time_s: float) -> int:
+        """The number of whole FS_GCS_CHECK_PERIOD_S periods in ``time_s`` (s)."""
+        return math.floor(time_s * FS_GCS_CHECK_HZ + _SLOT_EPS)
+
+    def _failsafe_check_due(self, now: float) -> bool:
+        """True once per FS_GCS_CHECK_PERIOD_S: simulated time ``now`` (s) has crossed a
+        multiple of it since the last check (ArduCopter's three_hz_loop)."""
+        slot = self._check_slot(now)
+        if slot <= self._failsafe_slot:
+            return False
+        self._failsafe_slot = slot
+        return True
 
     def _tick_guided(self, now: float, dt: float, flying: np.ndarray) -> None:
         """A position+velocity target moves with its velocity (ArduPilot integrates it),
@@ -1105,14 +1192,23 @@ class Fleet:
             self._disarm(int(i))
 
     def _tick_failsafe(self, now: float) -> None:
-        enabled = self.params["FS_GCS_ENABLE"] > 0
-        late = (now - self.gcs_seen) > self.params["FS_GCS_TIMEOUT"]
-        seen = np.isfinite(self.gcs_seen)
-        recovered = self.failsafe_gcs & ~late
+        """ArduCopter failsafe_gcs_check at simulated time ``now`` (s), armed or not.
+
+        Only vehicles with FS_GCS_ENABLE > 0 that have heard SYSID_MYGCS at least once
+        are checked (as ArduCopter returns early otherwise, a failsafe that is on when
+        FS_GCS_ENABLE is set to 0 stays on). Silent longer than FS_GCS_TIMEOUT (s): the
+        failsafe starts; heard again within it: it clears.
+        """
+        checked = (self.params["FS_GCS_ENABLE"] > 0) & np.isfinite(self.gcs_seen)
+        if not checked.any():
+            return
+        silent_s = now - self.gcs_seen
+        timeout_s = self.params["FS_GCS_TIMEOUT"]
+        recovered = checked & self.failsafe_gcs & (silent_s < timeout_s)
         for i in np.flatnonzero(recovered):
             self.failsafe_gcs[i] = False
             self.text(int(i), SEVERITY_WARNING, "GCS Failsafe Cleared")
-        trigger = enabled & seen & late & ~self.failsafe_gcs
+        trigger = checked & ~self.failsafe_gcs & (silent_s > timeout_s)
         for i in np.flatnonzero(trigger):
             self.failsafe_gcs[i] = True
             self._failsafe_action(int(i))

@@ -1,6 +1,6 @@
 """The flight log: one directory per flight, written as the flight goes.
 
-    flight.tlog     every MAVLink datagram in and out, each behind an 8-byte
+    flight.tlog     every MAVLink frame in and out, whole, each behind an 8-byte
                     big-endian microsecond timestamp (the .tlog format that
                     pymavlink's mavlogdump and MAVProxy read)
     record.f32      the flight record: one fixed-size float32 row per tick
@@ -109,10 +109,12 @@ class FlightLog:
         self._queue.put(("record", row.tobytes()))
 
     def tlog(self, data: bytes, t: float | None = None) -> None:
-        """One raw MAVLink datagram (either direction), stamped with wall time in us.
+        """Whole MAVLink frames (either direction, from any transport), stamped with wall
+        time in us.
 
-        A datagram may carry several frames; the writer thread gives each frame its
-        own timestamp, as the .tlog format (one frame per record) requires."""
+        One call may carry several frames (a datagram, or what one stream read completed);
+        the writer thread gives each frame its own timestamp, as the .tlog format (one
+        frame per record) requires."""
         stamp = int((self.clock() if t is None else t) * 1e6)
         self._queue.put(("tlog", struct.pack(">Q", stamp) + bytes(data)))
 

@@ -26,6 +26,11 @@ from swarmgcs.runner import Command, Request, Runner
 
 PROG = "swarmgcs fly"
 SITL_START_TIMEOUT_S = 60.0
+READY_TIMEOUT_S = 30.0
+"""s: how long the vehicles have to be heard, with a position and a GPS fix."""
+DUPLICATE_SETTLE_S = 2.0
+"""s: after a shared system id is first heard, listen this long so the refusal names every
+connection that shares it (each vehicle heartbeats at 1 Hz)."""
 
 
 class FlyError(Exception):
@@ -190,6 +195,26 @@ def _one_vehicle_each(urls: str) -> int | None:
     return None
 
 
+async def _wait_ready(gcs: GroundStation, expected: int | None) -> list[int]:
+    """The vehicles, once heard with a position and a fix. Refuses (FlyError) when separate
+    vehicles share a system id: their commands and telemetry would be mixed up."""
+    waiting = asyncio.ensure_future(
+        gcs.wait_ready(count=expected, timeout=READY_TIMEOUT_S, min_fix=3)
+    )
+    try:
+        while not waiting.done():
+            await asyncio.wait({waiting}, timeout=0.2)
+            first = gcs.first_duplicate
+            if first is not None and (waiting.done() or gcs.now() - first >= DUPLICATE_SETTLE_S):
+                raise FlyError(gcs.describe_duplicates())
+    finally:
+        waiting.cancel()
+    try:
+        return waiting.result()
+    except TimeoutError as exc:
+        raise FlyError(f"vehicles not ready: {exc}") from None
+
+
 async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
     gcs = GroundStation(
@@ -209,10 +234,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     interrupted = False
     async with gcs:
         expected = m.sitl.count if sitl is not None else _one_vehicle_each(urls)
-        try:
-            ids = await gcs.wait_ready(count=expected, timeout=30.0, min_fix=3)
-        except TimeoutError as exc:
-            raise FlyError(f"vehicles not ready: {exc}") from None
+        ids = await _wait_ready(gcs, expected)
         if not ids:
             raise FlyError(f"no vehicle answered on {urls}")
         if sitl is None:

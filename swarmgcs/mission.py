@@ -36,7 +36,8 @@ class Swarm:
     """Connection strings (``udpout:127.0.0.1:14541-14560``, ``tcp:HOST:PORT``, ...);
     empty: start the embedded SITL of [sitl]."""
     gcs_system_id: int = field(default=255, metadata={"min": 1, "max": 255})
-    """The ground station's MAVLink system id (ArduPilot's SYSID_MYGCS defaults to 255)."""
+    """The ground station's MAVLink system id (ArduPilot's MAV_GCS_SYSID, SYSID_MYGCS before
+    4.7, defaults to 255)."""
     origin: tuple[float, float, float] | None = None
     """(lat deg, lon deg, alt m AMSL) of the local ENU origin; default: the SITL home,
     or the first vehicle's home position."""

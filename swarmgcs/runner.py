@@ -32,7 +32,9 @@ import numpy as np
 
 from swarmgcs import assignment, control, formations
 from swarmgcs.flightlog import FlightLog
-from swarmgcs.link.gcs import FleetError, GroundStation
+from swarmgcs.ids import compact_ids, grouped_lines
+from swarmgcs.link.commands import CommandError
+from swarmgcs.link.gcs import REASON_SEVERITY, FleetError, GroundStation, error_reason
 from swarmgcs.link.modes import Autopilot, ModeIntent
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
@@ -40,6 +42,12 @@ HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
 TAKEOFF_BAND_M = 0.5
 """m: a vehicle has taken off when it is this close to the take-off altitude."""
+REPORT_PERIOD_S = 1.0
+"""s (wall): vehicles' messages and arming refusals are printed grouped at most this often."""
+GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
+"""ArduPilot's parameter naming the ground station its failsafe listens to (4.7, older)."""
+GCS_FAILSAFE_VALUES = {"land": 5, "rtl": 1}
+"""FS_GCS_ENABLE for each [safety] gcs_failsafe: 5 LAND (always), 1 RTL."""
 
 
 class Command(enum.Enum):
@@ -148,6 +156,10 @@ class Runner:
         self.rows = self.gcs.table.rows_of(self.sysids)
         self.landed_ids: set[int] = set()
         """Vehicles the operator took out of the mission (landed or RTL on request)."""
+        self._ids_set = set(self.sysids)
+        self._texts_seen = 0
+        """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
+        ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
 
     # ---- time and events -------------------------------------------------------------
     def now(self) -> float:
@@ -354,7 +366,7 @@ class Runner:
         await self._set_gcs_failsafe(ids)
         await fleet.set_mode(ModeIntent.GUIDED, ids)
         self.emit("guided", f"{len(ids)} vehicles in GUIDED")
-        await fleet.arm(ids)
+        await self._arm(ids)
         self.emit("armed", f"{len(ids)} vehicles armed")
         await fleet.takeoff(stage.altitude, ids)
         self.emit("takeoff", f"taking off to {stage.altitude:g} m")
@@ -376,12 +388,76 @@ class Runner:
         self.hold_all()
         return res
 
+    async def _arm(self, ids: list[int]) -> None:
+        """Arm every vehicle once it is ready (it has heard us, its pre-arm checks pass);
+        refusals are retried while they may clear and shown as they come, grouped by the
+        vehicles' own reasons. Raises FleetError naming each reason if some never arm."""
+        refused: dict[int, str] = {}
+
+        def on_refused(sysid: int, exc: CommandError) -> None:
+            refused[sysid] = error_reason(exc)
+
+        arming = asyncio.ensure_future(
+            self.gcs.fleet.arm_when_ready(ids, on_refused=on_refused, check=False)
+        )
+        try:
+            while not arming.done():
+                await asyncio.wait({arming}, timeout=REPORT_PERIOD_S)
+                self.relay_statustext()
+                if refused:
+                    self.emit(
+                        "arm_refused",
+                        f"arming refused (retrying for up to {self.gcs.config.arm_timeout:g} s): "
+                        + grouped_lines(refused),
+                        reasons=dict(refused),
+                    )
+                    refused.clear()
+        finally:
+            arming.cancel()
+        res = arming.result()
+        if res.failed:
+            self.emit(
+                "arm_failed", "arming failed: " + grouped_lines(res.reasons()),
+                reasons=res.reasons(),
+            )
+            raise FleetError(res)
+
+    async def _check_gcs_sysid(self, ids: list[int]) -> None:
+        """ArduPilot's GCS failsafe counts only heartbeats from MAV_GCS_SYSID (SYSID_MYGCS
+        before 4.7): say so when a vehicle's is not this ground station's system id."""
+        ours = self.gcs.config.system_id
+        res = await self.gcs.fleet.run(
+            "read the GCS system id",
+            lambda s: self.gcs.get_param_any(s, GCS_SYSID_PARAMS),
+            ids,
+            check=False,
+        )
+        other = {
+            s: f"{name} is {value:g}" for s, (name, value) in res.returned.items() if value != ours
+        }
+        if other:
+            self.emit(
+                "warning",
+                f"{grouped_lines(other)}, not this ground station's system id {ours}: their "
+                f"GCS failsafe will not hear it (set the parameter to {ours} or "
+                "[swarm] gcs_system_id to theirs)",
+                sysids=sorted(other),
+            )
+        if res.failed:
+            self.emit(
+                "warning",
+                f"could not read {' / '.join(GCS_SYSID_PARAMS)}: "
+                + grouped_lines(res.reasons()),
+                sysids=res.failed,
+            )
+
     async def _set_gcs_failsafe(self, ids: list[int]) -> None:
         """FS_GCS_ENABLE on the ArduPilot vehicles, so a killed ground station lands them."""
-        value = {"land": 5, "rtl": 1}.get(self.mission.safety.gcs_failsafe)
+        value = GCS_FAILSAFE_VALUES.get(self.mission.safety.gcs_failsafe)
         ardupilot = [s for s in ids if self.gcs.autopilot(s) is Autopilot.ARDUPILOT]
         if value is None or not ardupilot:
             return
+        await self._check_gcs_sysid(ardupilot)
         res = await self.gcs.fleet.set_param("FS_GCS_ENABLE", value, ardupilot, check=False)
         what = self.mission.safety.gcs_failsafe
         if res.failed:
@@ -585,11 +661,26 @@ class Runner:
                 **blocks,
             )
 
+    def relay_statustext(self) -> None:
+        """The vehicles' warnings and errors (STATUSTEXT, WARNING or worse) since the last
+        call, grouped by text: to the terminal and the event log (the TUI reads them itself)."""
+        fresh = self.gcs.statustext_after(self._texts_seen)
+        self._texts_seen = 0
+        """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
+        ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
+        by_text: dict[str, list[int]] = {}
+        for _t, sysid, severity, text in fresh:
+            if severity <= REASON_SEVERITY and sysid in self._ids_set:
+                by_text.setdefault(str(text), []).append(int(sysid))
+        for text, ids in by_text.items():
+            self.emit("statustext", f"vehicles {compact_ids(ids)}: {text}", sysids=ids)
+
     def _progress(self) -> None:
         wall = time.monotonic()
         if wall - self._last_progress < 1.0:
             return
         self._last_progress = wall
+        self.relay_statustext()
         s = self.status
         print(
             f"[{s.elapsed_s:7.1f} s] {s.stage:<10} RMS {s.rms_error_m:6.2f} m  max "

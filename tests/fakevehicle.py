@@ -131,6 +131,7 @@ class FakeVehicle:
         self.data_stream_requests: list[tuple[int, int]] = []
         self.params: dict[str, tuple[float, int]] = {
             "SYSID_THISMAV": (float(sysid), mav.MAV_PARAM_TYPE_UINT8),
+            "SYSID_MYGCS": (255.0, mav.MAV_PARAM_TYPE_UINT8),
             "WPNAV_SPEED": (500.0, mav.MAV_PARAM_TYPE_REAL32),
             "FENCE_ENABLE": (0.0, mav.MAV_PARAM_TYPE_INT8),
         }

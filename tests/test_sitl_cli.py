@@ -1,9 +1,9 @@
 """The SITL as a process: start-up lines, bad options, clean exit; and the test helpers.
 
-:class:`SitlProcess` starts ``python -m sitl`` on free loopback ports and always
-kills it in teardown; :class:`Gcs` is a pymavlink ``mavutil`` ground station
-with command/parameter helpers that keeps sending its HEARTBEAT while it waits.
-The other ``test_sitl_*`` modules import both from here.
+:class:`SitlProcess` starts ``python -m sitl`` on free loopback ports (UDP, or TCP
+with ``tcp=True``) and always kills it in teardown; :class:`Gcs` is a pymavlink
+``mavutil`` ground station with command/parameter helpers that keeps sending its
+HEARTBEAT while it waits. The other ``test_sitl_*`` modules import both from here.
 """
 
 from __future__ import annotations
@@ -28,14 +28,17 @@ import pymap3d  # an independent geodesy for the assertions
 import pytest
 from pymavlink import mavutil
 
+from swarmgcs.link import ports
 from swarmgcs.link.ports import free_udp_block
 
 REPO = Path(__file__).resolve().parents[1]
 M = mavutil.mavlink
 VEHICLE_LINE = re.compile(
-    r"vehicle (\d+) sysid (\d+) (?:udp \S+:(\d+)|gcs \S+) lat (\S+) lon (\S+) alt (\S+) "
-    r"east (\S+) north (\S+)"
+    r"vehicle (\d+) sysid (\d+) (?:(udp|tcp) \S+:(\d+)|gcs \S+) lat (\S+) lon (\S+) "
+    r"alt (\S+) east (\S+) north (\S+)"
 )
+TCP_PORTS = (20000, 60000)
+"""The range free TCP port blocks are picked from."""
 
 
 def free_base_port(count: int) -> int:
@@ -43,19 +46,31 @@ def free_base_port(count: int) -> int:
     return free_udp_block(count)
 
 
+def free_tcp_block(count: int) -> int:
+    """A random base port with ``count`` consecutive free TCP ports on 127.0.0.1."""
+    low, high = TCP_PORTS
+    return ports.free_tcp_block(count, low=low, high=high)
+
+
 class SitlProcess:
     """``python -m sitl`` in a child process, on free ports; ``stop()`` always ends it."""
 
-    def __init__(self, count: int, *args: str, speedup: float = 1.0, ports: bool = True):
+    def __init__(
+        self, count: int, *args: str, speedup: float = 1.0, ports: bool = True, tcp: bool = False
+    ):
         self.count = count
         self.speedup = speedup
         self.lines: list[str] = []
         self.vehicles: dict[int, dict] = {}
         for _attempt in range(5):
-            self.base = free_base_port(count) if ports else 0
+            self.lines = []
+            free = free_tcp_block if tcp else free_base_port
+            self.base = free(count) if ports else 0
             cmd = [sys.executable, "-m", "sitl", "--count", str(count), "--speedup", str(speedup)]
             if ports:
                 cmd += ["--base-port", str(self.base)]
+            if tcp:
+                cmd += ["--tcp"]
             cmd += list(args)
             self.proc = subprocess.Popen(
                 cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
@@ -76,12 +91,13 @@ class SitlProcess:
                 i = int(m.group(1))
                 self.vehicles[i] = {
                     "sysid": int(m.group(2)),
-                    "port": int(m.group(3)) if m.group(3) else None,
-                    "lat": float(m.group(4)),
-                    "lon": float(m.group(5)),
-                    "alt": float(m.group(6)),
-                    "east": float(m.group(7)),
-                    "north": float(m.group(8)),
+                    "transport": m.group(3) or "gcs",
+                    "port": int(m.group(4)) if m.group(4) else None,
+                    "lat": float(m.group(5)),
+                    "lon": float(m.group(6)),
+                    "alt": float(m.group(7)),
+                    "east": float(m.group(8)),
+                    "north": float(m.group(9)),
                 }
 
     def _reader(self) -> None:
@@ -110,7 +126,7 @@ class SitlProcess:
         return self.proc.stderr.read()
 
     def port(self, i: int) -> int:
-        """UDP port of vehicle i (1-based)."""
+        """UDP (or TCP) port of vehicle i (1-based)."""
         return self.base + i - 1
 
     def stop(self, sig: int = signal.SIGINT, timeout: float = 15.0) -> tuple[int, list[str], str]:
@@ -142,12 +158,14 @@ class SitlProcess:
 
 
 def sitl_processes():
-    """Generator for a fixture: yields ``start(count, *args, speedup=, ports=)``; every
+    """Generator for a fixture: yields ``start(count, *args, speedup=, ports=, tcp=)``; every
     process it started is stopped (and killed if need be) at teardown."""
     started: list[SitlProcess] = []
 
-    def start(count: int, *args: str, speedup: float = 1.0, ports: bool = True) -> SitlProcess:
-        s = SitlProcess(count, *args, speedup=speedup, ports=ports)
+    def start(
+        count: int, *args: str, speedup: float = 1.0, ports: bool = True, tcp: bool = False
+    ) -> SitlProcess:
+        s = SitlProcess(count, *args, speedup=speedup, ports=ports, tcp=tcp)
         started.append(s)
         return s
 
@@ -300,6 +318,17 @@ class Gcs:
                     return msg.result
         raise AssertionError(f"no COMMAND_ACK for {cmd}")
 
+    def get_param(self, name: str) -> float:
+        """PARAM_REQUEST_READ by name -> the value of the PARAM_VALUE answering it (that name)."""
+        for _ in range(3):
+            self.m.mav.param_request_read_send(self.target, 1, name.encode(), -1)
+            try:
+                msg = self.wait("PARAM_VALUE", lambda m: m.param_id == name, sim_timeout=2.0)
+            except AssertionError:
+                continue
+            return msg.param_value
+        raise AssertionError(f"no PARAM_VALUE for {name}")
+
     def set_param(self, name: str, value: float, ptype: int = M.MAV_PARAM_TYPE_REAL32) -> float:
         """PARAM_SET -> the value the vehicle answers with in PARAM_VALUE."""
         for _ in range(3):
@@ -337,7 +366,7 @@ def test_start_up_lines_place_vehicles_apart_and_exit_cleanly_on_sigterm(sitl_fa
     assert sorted(sitl.vehicles) == list(range(1, 13))
     for i, v in sitl.vehicles.items():
         assert v["sysid"] == i
-        assert v["port"] == sitl.base + i - 1
+        assert v["transport"] == "udp" and v["port"] == sitl.base + i - 1
         assert v["alt"] == pytest.approx(488.0, abs=0.01)
         # The printed lat/lon is the printed east/north offset from home.
         e, n, _ = pymap3d.geodetic2enu(v["lat"], v["lon"], v["alt"], 47.397742, 8.545594, 488)
@@ -380,6 +409,9 @@ def test_grid_layout_spacing(sitl_factory):
         (["--count", "3", "--base-port", "65534"], "valid UDP ports"),
         (["--count", "2", "--bogus"], "unrecognized"),
         (["--count", "2", "--seed", "-1"], "--seed"),
+        (["--count", "2", "--tcp", "--gcs", "udpout:127.0.0.1:14550"], "--tcp and --gcs"),
+        (["--count", "3", "--tcp", "--base-port", "65534"], "valid TCP ports"),
+        (["--count", "1", "--state-dir", "/dev/null"], "state directory /dev/null"),
     ],
 )
 @pytest.mark.timeout(30)

@@ -24,6 +24,9 @@ def sitl_factory():
 
 
 GUIDED, LOITER, RTL, LAND, STABILIZE = 4, 5, 6, 9, 0
+FLOOD_PAUSE_S = 0.03
+"""s of rest after every 200 junk datagrams: a slow (2-CPU) machine running the SITL at
+x10 otherwise overflows the socket buffer and drops a third of them."""
 ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED
 
 
@@ -376,7 +379,7 @@ def test_ten_thousand_random_datagrams_then_a_normal_flight(sitl_factory):
                 data = bytes([0xFD, 0xFF]) + rng.randbytes(rng.randint(0, 40))
             junk.sendto(data, ("127.0.0.1", port))
             if k % 200 == 199:
-                time.sleep(0.005)  # pace it a little so loopback does not drop it all
+                time.sleep(FLOOD_PAUSE_S)  # pace it so loopback does not drop much of it
         # The other vehicle kept talking through the flood.
         other.wait("HEARTBEAT", lambda h: h is not hb_other_before, sim_timeout=3)
         gcs = Gcs(f"udpout:127.0.0.1:{port}", target=1, speedup=speedup)

@@ -21,12 +21,23 @@ from sitl.geodesy import LocalTangentPlane
 from sitl.modes import MODES, LandedState, Mode
 from sitl.params import load_airframe
 from sitl.server import Link, LinkStats, Server, parse_datagram
-from sitl.vehicle import PARAMS, Fleet
+from sitl.vehicle import FS_GCS_CHECK_PERIOD_S, PARAM_INDEX, PARAMS, Fleet
 from sitl.world import Motors, World
 
 M = mavlink
 HOME = (-35.363262, 149.165237, 584.0)
 FRAME = load_airframe("f450")
+TICK_S = 0.01
+"""s: the server tick the Rig runs (Server's default)."""
+PREARM = M.MAV_SYS_STATUS_PREARM_CHECK
+ARM = M.MAV_CMD_COMPONENT_ARM_DISARM
+
+
+def next_check(t: float) -> float:
+    """s: the tick at which the first 3 Hz GCS failsafe check after time ``t`` runs (the
+    first tick at or after the next multiple of 1/3 s)."""
+    boundary = (math.floor(t / FS_GCS_CHECK_PERIOD_S + 1e-9) + 1) * FS_GCS_CHECK_PERIOD_S
+    return math.ceil(boundary / TICK_S - 1e-9) * TICK_S
 
 
 class MemoryLink(Link):
@@ -467,8 +478,9 @@ def test_gcs_failsafe_rtl_counts_only_sysid_mygcs_and_clears():
     assert hb.system_status == M.MAV_STATE_CRITICAL and hb.custom_mode == Mode.RTL
     assert rig.fleet.gcs_seen[0] == pytest.approx(t_hb)
     rig.heartbeat(0)
-    rig.run(0.1)
-    assert not rig.fleet.failsafe_gcs[0]
+    t_back = rig.t
+    t_clear = rig.run_until(lambda: not rig.fleet.failsafe_gcs[0], 1.0)
+    assert t_clear == pytest.approx(next_check(t_back), abs=1e-9)  # the next 3 Hz check
     assert any(
         m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe Cleared"
         for r, m in rig.link.received
@@ -483,12 +495,224 @@ def test_gcs_failsafe_on_the_ground_disarms():
     rig.mode(0, Mode.GUIDED)
     rig.heartbeat(0)
     rig.command(0, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
-    rig.run(5.2)
+    rig.run(5.0 + FS_GCS_CHECK_PERIOD_S + TICK_S)
     assert not rig.fleet.armed[0]
     assert any(
         m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe - Disarming"
         for _, m in rig.link.received
     )
+
+
+def replies(rig: Rig, i: int) -> list[tuple[str, object]]:
+    """What vehicle i sent since the last command, in order: (type, text or result)."""
+    out = []
+    for r, m in rig.link.received:
+        if r != i:
+            continue
+        if m.get_type() == "STATUSTEXT":
+            out.append(("STATUSTEXT", m.text, m.severity))
+        elif m.get_type() == "COMMAND_ACK":
+            out.append(("COMMAND_ACK", m.result))
+    return out
+
+
+def sys_status(rig: Rig, i: int):
+    """Vehicle i's next SYS_STATUS (its 1 Hz stream)."""
+    rig.link.received.clear()
+    rig.run_until(
+        lambda: any(r == i and m.get_type() == "SYS_STATUS" for r, m in rig.link.received), 1.5
+    )
+    return rig.last(i, "SYS_STATUS")
+
+
+def silence_until_failsafe(rig: Rig, i: int) -> float:
+    """Heartbeats from 255 for 2 s, then none until vehicle i is in its GCS failsafe:
+    returns the time of the last heartbeat."""
+    rig.run(2.0, lambda: rig.heartbeat(i) if round(rig.t / TICK_S) % 50 == 0 else None)
+    t_last = float(rig.fleet.gcs_seen[i])
+    rig.run_until(lambda: rig.fleet.failsafe_gcs[i], 10.0)
+    return t_last
+
+
+def test_a_disarmed_vehicle_in_gcs_failsafe_refuses_to_arm_until_its_gcs_is_back():
+    rig = Rig(2)
+    fleet = rig.fleet
+    rig.param(0, "FS_GCS_ENABLE", 5)  # vehicle 1 (row 1) keeps 0: never in failsafe
+    for i in (0, 1):
+        assert rig.mode(i, Mode.GUIDED) == M.MAV_RESULT_ACCEPTED
+    timeout = rig.param(0, "FS_GCS_TIMEOUT", 5.0)
+    rig.link.received.clear()
+    t_last = silence_until_failsafe(rig, 0)
+    # Disarmed, it enters the failsafe at the first 3 Hz check after FS_GCS_TIMEOUT.
+    assert rig.t == pytest.approx(next_check(t_last + timeout), abs=1e-6)
+    assert rig.t - t_last > timeout
+    assert [t for k, t, *_ in replies(rig, 0) if k == "STATUSTEXT"] == ["GCS Failsafe"]
+    assert not fleet.failsafe_gcs[1] and not fleet.armed.any()
+    assert fleet.prearm_ok().tolist() == [False, True]
+    st0, st1 = sys_status(rig, 0), sys_status(rig, 1)
+    for status in (st0, st1):
+        assert status.onboard_control_sensors_present & PREARM
+        assert status.onboard_control_sensors_enabled & PREARM
+    assert not st0.onboard_control_sensors_health & PREARM
+    assert st1.onboard_control_sensors_health & PREARM
+    # Refused with its reason first, then FAILED; it stays in the failsafe, silent.
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
+    assert replies(rig, 0) == [
+        ("STATUSTEXT", "Arm: GCS failsafe on", M.MAV_SEVERITY_CRITICAL),
+        ("COMMAND_ACK", M.MAV_RESULT_FAILED),
+    ]
+    assert rig.command(1, ARM, 1) == M.MAV_RESULT_ACCEPTED  # the other one arms
+    rig.link.received.clear()
+    rig.run(20.0)
+    assert fleet.failsafe_gcs[0] and not fleet.armed[0]
+    assert not [m for r, m in rig.link.received if r == 0 and m.get_type() == "STATUSTEXT"]
+    # Its GCS is back just after a 3 Hz check: until the next one, arming is still refused.
+    slot = math.floor(rig.t / FS_GCS_CHECK_PERIOD_S + 1e-9)
+    rig.run_until(lambda: math.floor(rig.t / FS_GCS_CHECK_PERIOD_S + 1e-9) > slot, 1.0)
+    rig.heartbeat(0)
+    t_back = rig.t
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
+    assert ("STATUSTEXT", "Arm: GCS failsafe on", M.MAV_SEVERITY_CRITICAL) in replies(rig, 0)
+    rig.link.received.clear()
+    t_clear = rig.run_until(lambda: not fleet.failsafe_gcs[0], 1.0)
+    assert t_clear == pytest.approx(next_check(t_back), abs=1e-6)
+    assert FS_GCS_CHECK_PERIOD_S - TICK_S < t_clear - t_back <= FS_GCS_CHECK_PERIOD_S + TICK_S
+    assert ("STATUSTEXT", "GCS Failsafe Cleared", M.MAV_SEVERITY_WARNING) in replies(rig, 0)
+    assert fleet.prearm_ok()[0]
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert replies(rig, 0) == [
+        ("STATUSTEXT", "Arming motors", M.MAV_SEVERITY_INFO),
+        ("COMMAND_ACK", M.MAV_RESULT_ACCEPTED),
+    ]
+
+
+def test_a_forced_arm_skips_the_gcs_failsafe_check_and_does_not_clear_it():
+    rig = Rig(1)
+    rig.param(0, "FS_GCS_ENABLE", 5)
+    rig.mode(0, Mode.GUIDED)
+    silence_until_failsafe(rig, 0)
+    assert rig.command(0, ARM, 1, 2989) == M.MAV_RESULT_ACCEPTED
+    assert rig.fleet.armed[0] and rig.fleet.failsafe_gcs[0]  # arming does not clear it
+    assert rig.fleet.prearm_ok()[0]  # ArduCopter stops the pre-arm checks once armed
+    assert sys_status(rig, 0).onboard_control_sensors_health & PREARM
+    assert rig.command(0, ARM, 0) == M.MAV_RESULT_ACCEPTED
+    assert not rig.fleet.prearm_ok()[0]
+
+
+def test_a_gcs_failsafe_stays_on_while_fs_gcs_enable_is_0_as_arducopter():
+    rig = Rig(1)
+    rig.param(0, "FS_GCS_ENABLE", 5)
+    silence_until_failsafe(rig, 0)
+    rig.param(0, "FS_GCS_ENABLE", 0)  # failsafe_gcs_check returns early: nothing clears it
+    rig.run(2.0, lambda: rig.heartbeat(0))
+    assert rig.fleet.failsafe_gcs[0]
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
+    rig.param(0, "FS_GCS_ENABLE", 5)
+    t_on = rig.t
+    t_clear = rig.run_until(lambda: not rig.fleet.failsafe_gcs[0], 1.0)
+    assert t_clear - t_on <= FS_GCS_CHECK_PERIOD_S + TICK_S
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
+
+
+def test_batt_arm_volt_above_the_battery_refuses_arming_until_it_is_lowered():
+    rig = Rig(2)
+    rig.mode(0, Mode.GUIDED)
+    volts = sys_status(rig, 0).voltage_battery / 1000.0
+    assert volts == pytest.approx(12.594, abs=0.002)  # full 3S at the avionics' 0.3 A
+    assert rig.param(0, "BATT_ARM_VOLT", -1.0) == 0.0  # refused: below 0
+    assert rig.param(0, "BATT_ARM_VOLT", 14.0) == 14.0
+    assert rig.fleet.prearm_ok().tolist() == [False, True]
+    assert not sys_status(rig, 0).onboard_control_sensors_health & PREARM
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
+    assert replies(rig, 0) == [
+        ("STATUSTEXT", "Arm: Battery 1 below minimum arming voltage", M.MAV_SEVERITY_CRITICAL),
+        ("COMMAND_ACK", M.MAV_RESULT_FAILED),
+    ]
+    rig.run(5.0)
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED  # it does not clear by itself
+    assert rig.command(0, ARM, 1, 2989) == M.MAV_RESULT_ACCEPTED  # forced: skipped
+    assert rig.command(0, ARM, 0) == M.MAV_RESULT_ACCEPTED
+    assert rig.param(0, "BATT_ARM_VOLT", 12.5) == 12.5  # below 12.59 V: passes
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
+    assert rig.command(0, ARM, 0) == M.MAV_RESULT_ACCEPTED
+    assert rig.param(0, "BATT_ARM_VOLT", 0.0) == 0.0  # off
+    assert sys_status(rig, 0).onboard_control_sensors_health & PREARM
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
+
+
+def test_every_failing_pre_arm_check_is_reported_before_the_ack():
+    rig = Rig(1)
+    rig.param(0, "FS_GCS_ENABLE", 5)
+    rig.param(0, "BATT_ARM_VOLT", 13.0)
+    silence_until_failsafe(rig, 0)
+    assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
+    assert [r[1] for r in replies(rig, 0)] == [
+        "Arm: GCS failsafe on",
+        "Arm: Battery 1 below minimum arming voltage",
+        M.MAV_RESULT_FAILED,
+    ]
+
+
+def test_sys_status_prearm_bit_per_vehicle():
+    rig = Rig(4)
+    rig.mode(1, Mode.GUIDED)
+    rig.param(1, "SIM_GPS_DISABLE", 1)  # GUIDED needs a fix
+    rig.param(2, "BATT_ARM_VOLT", 20.0)
+    rig.param(3, "BATT_ARM_VOLT", 20.0)
+    assert rig.command(3, ARM, 1, 2989) == M.MAV_RESULT_ACCEPTED  # armed: checks not run
+    rig.link.received.clear()
+    rig.run(1.05)
+    health = {}
+    for i in range(4):
+        status = rig.last(i, "SYS_STATUS")
+        assert status.onboard_control_sensors_present & PREARM == PREARM
+        assert status.onboard_control_sensors_enabled & PREARM == PREARM
+        health[i] = bool(status.onboard_control_sensors_health & PREARM)
+    assert health == {0: True, 1: False, 2: False, 3: True}
+    assert rig.fleet.prearm_ok().tolist() == [True, False, False, True]
+
+
+# ---- parameters -------------------------------------------------------------------------
+
+
+def read_param(rig: Rig, i: int, name: str):
+    """PARAM_REQUEST_READ by name -> vehicle i's PARAM_VALUE (the only reply)."""
+    rig.link.received.clear()
+    rig.send(i, rig.enc.param_request_read_encode(i + 1, 1, name.encode(), -1))
+    vals = [m for r, m in rig.link.received if r == i and m.get_type() == "PARAM_VALUE"]
+    assert len(vals) == 1
+    return vals[0]
+
+
+def test_ardupilot_4_7_parameter_names_are_aliases_of_the_old_ones():
+    rig = Rig(2)
+    saved = []
+    rig.fleet.on_param_set = lambda i, name, value: saved.append((i, name, value))
+    mygcs, thismav = PARAM_INDEX["SYSID_MYGCS"], PARAM_INDEX["SYSID_THISMAV"]
+    v = read_param(rig, 1, "MAV_GCS_SYSID")
+    assert (v.param_id, v.param_value, v.param_index) == ("MAV_GCS_SYSID", 255.0, mygcs)
+    v = read_param(rig, 1, "MAV_SYSID")
+    assert (v.param_id, v.param_value, v.param_index) == ("MAV_SYSID", 2.0, thismav)
+    # Set by the new name: the echo carries it; the old name reads the new value.
+    assert rig.param(1, "MAV_GCS_SYSID", 250) == 250.0
+    assert rig.last(1, "PARAM_VALUE").param_id == "MAV_GCS_SYSID"
+    assert read_param(rig, 1, "SYSID_MYGCS").param_value == 250.0
+    assert read_param(rig, 0, "SYSID_MYGCS").param_value == 255.0  # its own vehicle only
+    assert rig.param(1, "MAV_GCS_SYSID", 0) == 250.0  # out of range: refused, old value
+    assert rig.param(1, "MAV_SYSID", 42) == 42.0
+    assert read_param(rig, 1, "SYSID_THISMAV").param_value == 42.0
+    assert saved == [(1, "SYSID_MYGCS", 250.0), (1, "SYSID_THISMAV", 42.0)]
+    # The failsafe now listens to system 250, not 255.
+    rig.heartbeat(1, sysid=255)
+    assert not np.isfinite(rig.fleet.gcs_seen[1])
+    rig.heartbeat(1, sysid=250)
+    assert rig.fleet.gcs_seen[1] == pytest.approx(rig.t)
+    # The list keeps the old names only.
+    rig.link.received.clear()
+    rig.send(1, rig.enc.param_request_list_encode(2, 1))
+    names = [m.param_id for r, m in rig.link.received if m.get_type() == "PARAM_VALUE"]
+    assert names == [p.name for p in PARAMS] and "MAV_GCS_SYSID" not in names
+    assert "BATT_ARM_VOLT" in names
 
 
 # ---- telemetry --------------------------------------------------------------------------

@@ -74,7 +74,7 @@ spacing = 6.0
 altitude = 10.0
 tolerance = {tolerance}
 hold = {hold}
-timeout = 60.0
+timeout = {timeout}
 """
 FOOTER = """
 [[stage]]
@@ -84,8 +84,10 @@ timeout = 60.0
 abort_separation = 1.0
 on_timeout = "{on_timeout}"
 """
-NEVER = {"tolerance": 0.01, "hold": 60.0}
-"""A formation stage that only the operator ends (its RMS never stays under 1 cm)."""
+NEVER = {"tolerance": 0.01, "hold": 60.0, "timeout": 600.0}
+"""A formation stage that only the operator ends (its RMS never stays under 1 cm, and it
+does not time out while a test presses keys: Textual's pilot waits for the app to go idle
+after each key, 1-2 s of wall time (8 s of mission) on a loaded machine)."""
 
 
 def write_mission(tmp_path: Path, name: str, count: int, formations: list[dict],
@@ -93,7 +95,9 @@ def write_mission(tmp_path: Path, name: str, count: int, formations: list[dict],
     port = fly._free_udp_block(15600 + (os.getpid() % 200) * 20, count)
     text = HEADER.format(name=name, count=count, port=port)
     for f in formations:
-        text += SQUARE.format(**{"shape": "square", "tolerance": 0.5, "hold": 1.0, **f})
+        text += SQUARE.format(
+            **{"shape": "square", "tolerance": 0.5, "hold": 1.0, "timeout": 60.0, **f}
+        )
     text += FOOTER.format(on_timeout=on_timeout)
     path = tmp_path / f"{name}.toml"
     path.write_text(text)

@@ -84,13 +84,18 @@ class UnknownVehicleError(LinkError, KeyError):
 class CommandError(LinkError):
     """The vehicle answered the command with a result other than ACCEPTED."""
 
-    def __init__(self, sysid: int, command: int, result: MavResult | int) -> None:
+    def __init__(self, sysid: int, command: int, result: MavResult | int, reason: str = "") -> None:
         self.sysid = sysid
         self.command = command
         self.result = MavResult(result)
-        super().__init__(
-            f"vehicle {sysid}: {command_name(command)} refused with MAV_RESULT {self.result.name}"
-        )
+        self.reason = reason
+        """The vehicle's own words (its STATUSTEXT around the refusal); "" when it said none."""
+        super().__init__(sysid, command, self.result)
+
+    def __str__(self) -> str:
+        text = f"vehicle {self.sysid}: {command_name(self.command)} refused with MAV_RESULT "
+        text += self.result.name
+        return f"{text} ({self.reason})" if self.reason else text
 
 
 class CommandTimeout(LinkError, TimeoutError):  # noqa: N818 - the name the project uses

@@ -38,6 +38,7 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmgcs.geo import MissionFrame
+from swarmgcs.ids import grouped_lines
 
 from .codec import Codec, MAVLinkMessage
 from .commands import (
@@ -86,6 +87,11 @@ TYPE_MASK_POS_VEL = 0x0DC0
 FORCE_DISARM_MAGIC = 21196.0
 _UINT16_MAX = 0xFFFF
 _ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
+_PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
+REASON_SEVERITY = mav.MAV_SEVERITY_WARNING
+"""STATUSTEXT at this severity or worse (lower) explains a refusal ("Arm: GCS failsafe on")."""
+_RETRYABLE = frozenset({MavResult.FAILED, MavResult.DENIED, MavResult.TEMPORARILY_REJECTED})
+"""Arming refusals that may clear by themselves (GCS failsafe, EKF settling, pre-arm)."""
 _NAN = math.nan
 
 _DATA_STREAM_OF = {
@@ -113,7 +119,8 @@ class LinkConfig:
     """Settings of the link layer (times in seconds of the monotonic clock)."""
 
     system_id: int = 255
-    """Our MAVLink system id; ArduPilot's GCS failsafe listens to SYSID_MYGCS (255)."""
+    """Our MAVLink system id; ArduPilot's GCS failsafe listens to MAV_GCS_SYSID (SYSID_MYGCS
+    before 4.7), 255 by default."""
     component_id: int = mav.MAV_COMP_ID_MISSIONPLANNER
     """Our component id (190)."""
     heartbeat_period: float = 1.0
@@ -139,6 +146,15 @@ class LinkConfig:
     """The same for PX4, whose OFFBOARD needs a stream above 2 Hz."""
     offboard_preroll: float = 1.0
     """Stream setpoints this long before asking PX4 for OFFBOARD."""
+    heard_us: float = 1.0
+    """Before arming, a vehicle must have been sent our heartbeats this long after we first
+    heard it: ArduPilot refuses to arm in its GCS failsafe until it hears its ground station."""
+    arm_timeout: float = 20.0
+    """How long arming waits for the pre-arm checks and retries a refusal that may clear."""
+    arm_retry_period: float = 1.0
+    """Pause between arming attempts after a refusal."""
+    reason_grace: float = 0.3
+    """After a refusal, wait this long for the vehicle's STATUSTEXT when none came before."""
     signing_key: bytes | None = None
     """MAVLink 2 signing key (32 bytes); None sends unsigned."""
     auto_origin: bool = True
@@ -153,6 +169,8 @@ class EventKind(Enum):
     STREAMS_FAILED = "streams_failed"
     ORIGIN = "origin"
     REROUTED = "rerouted"
+    DUPLICATE_ID = "duplicate_id"
+    """One system id heard on several connections: different vehicles sharing an id."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -168,12 +186,9 @@ class FleetError(LinkError):
 
     def __init__(self, result: FleetResult) -> None:
         self.result = result
-        shown = ", ".join(f"{s}: {e}" for s, e in sorted(result.errors.items())[:5])
-        more = len(result.errors) - 5
         super().__init__(
-            f"{result.operation}: {len(result.errors)} of {len(result)} vehicles failed ({shown}"
-            + (f", and {more} more" if more > 0 else "")
-            + ")"
+            f"{result.operation}: {len(result.errors)} of {len(result)} vehicles failed: "
+            + grouped_lines(result.reasons())
         )
 
 
@@ -209,6 +224,10 @@ class FleetResult(Mapping[int, Any]):
     @property
     def failed(self) -> list[int]:
         return sorted(self.errors)
+
+    def reasons(self) -> dict[int, str]:
+        """System id -> why it failed, without the "vehicle N:" prefix (for grouping)."""
+        return {s: error_reason(e) for s, e in self.errors.items()}
 
     def raise_on_failure(self) -> FleetResult:
         if self.errors:
@@ -264,6 +283,11 @@ class Fleet:
 
     async def arm(self, sysids=None, **kw) -> FleetResult:
         return await self.run("arm", self._gcs.arm, sysids, **kw)
+
+    async def arm_when_ready(self, sysids=None, *, on_refused=None, **kw) -> FleetResult:
+        return await self.run(
+            "arm", lambda s: self._gcs.arm_when_ready(s, on_refused=on_refused), sysids, **kw
+        )
 
     async def disarm(self, sysids=None, *, force: bool = False, **kw) -> FleetResult:
         return await self.run("disarm", lambda s: self._gcs.disarm(s, force=force), sysids, **kw)
@@ -343,6 +367,14 @@ class GroundStation:
         self.events: deque[LinkEvent] = deque(maxlen=10_000)
         self.statustext: deque[tuple[float, int, int, str]] = deque(maxlen=1000)
         """(time, sysid, severity, text) of the latest STATUSTEXT messages."""
+        self.statustext_total = 0
+        """STATUSTEXT messages received so far (the deque keeps the latest only)."""
+        self._texts_of: dict[int, deque[tuple[float, int, str]]] = {}
+        """System id -> its latest (time, severity, text): a refusal's reason."""
+        self._id_connections: dict[int, list[Connection]] = {}
+        """System id -> every connection it was heard on, in order (more than one: shared)."""
+        self.first_duplicate: float | None = None
+        """When a system id was first heard on a second connection (None: never)."""
         self.ignored_messages = 0
         """Messages from unknown systems (before their heartbeat) or other components."""
         self.handler_errors = 0
@@ -450,8 +482,9 @@ class GroundStation:
 
     # ================================================================ events
     def add_tap(self, tap: Callable[[bytes], None]) -> None:
-        """Call ``tap(data)`` with every datagram received and every frame sent, on every
-        connection (now and later): a flight log's tlog. Keep it cheap: it is the hot path."""
+        """Call ``tap(data)`` with whole MAVLink frames (every datagram received, every frame
+        a stream read completed, every frame sent) on every connection, now and later: a
+        flight log's tlog. Keep it cheap: it is the hot path."""
         self._taps.append(tap)
         for conn in self.connections:
             conn.taps = self._taps
@@ -533,8 +566,37 @@ class GroundStation:
     def _reroute(self, sysid: int, peer: Peer, now: float) -> None:
         old = self.routes.get(sysid)
         self.routes[sysid] = peer
-        if old is not None:
+        if old is None:
+            return
+        if old.conn is peer.conn:
             self._emit(EventKind.REROUTED, sysid, now, f"{old} -> {peer}")
+            return
+        conns = self._id_connections.setdefault(sysid, [old.conn])
+        if peer.conn not in conns:  # a second vehicle with this id, or one on two links
+            conns.append(peer.conn)
+            if self.first_duplicate is None:
+                self.first_duplicate = now
+            urls = ", ".join(str(c.url) for c in conns)
+            self._emit(EventKind.DUPLICATE_ID, sysid, now, urls)
+
+    def duplicate_ids(self) -> dict[int, list[str]]:
+        """System id -> the connections (URLs) it was heard on, for every id heard on more
+        than one connection: separate vehicles that were given the same id."""
+        return {
+            s: [str(c.url) for c in conns]
+            for s, conns in sorted(self._id_connections.items())
+            if len(conns) > 1
+        }
+
+    def describe_duplicates(self) -> str:
+        """One line naming every shared system id, its connections, and the fix."""
+        parts = []
+        for sysid, urls in self.duplicate_ids().items():
+            parts.append(f"system id {sysid} is used by {len(urls)} vehicles ({', '.join(urls)})")
+        return (
+            "; ".join(parts) + ": give each vehicle its own system id (parameter MAV_SYSID, "
+            "SYSID_THISMAV before ArduPilot 4.7; PX4 MAV_SYS_ID) and reboot it"
+        )
 
     def _regain(self, row: int, sysid: int, now: float) -> None:
         self.table._lost[row] = False
@@ -583,6 +645,8 @@ class GroundStation:
             m.voltage_battery * 1e-3 if m.voltage_battery != _UINT16_MAX else _NAN
         )
         t._battery_remaining[row] = m.battery_remaining if m.battery_remaining >= 0 else _NAN
+        if m.onboard_control_sensors_present & _PREARM:
+            t._prearm[row] = 1 if m.onboard_control_sensors_health & _PREARM else 0
 
     def _on_extended_sys_state(self, m: MAVLinkMessage, row: int, now: float) -> None:
         self.table._landed_state[row] = m.landed_state
@@ -597,7 +661,27 @@ class GroundStation:
         self.expectations.fulfil(("param", sysid, m.param_id), m)
 
     def _on_statustext(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        self.statustext.append((now, int(self.table._sysid[row]), m.severity, m.text))
+        sysid = int(self.table._sysid[row])
+        self.statustext.append((now, sysid, m.severity, m.text))
+        self.statustext_total += 1
+        texts = self._texts_of.get(sysid)
+        if texts is None:
+            texts = self._texts_of[sysid] = deque(maxlen=8)
+        texts.append((now, m.severity, m.text))
+
+    def statustext_after(self, count: int) -> list[tuple[float, int, int, str]]:
+        """The STATUSTEXT messages received after the first ``count`` (those still kept)."""
+        new = min(self.statustext_total - count, len(self.statustext))
+        return list(self.statustext)[len(self.statustext) - new :] if new > 0 else []
+
+    def texts_since(self, sysid: int, since: float) -> list[str]:
+        """The vehicle's warnings and errors (STATUSTEXT, WARNING or worse) since ``since``,
+        oldest first, each once."""
+        out: list[str] = []
+        for t, severity, text in self._texts_of.get(sysid, ()):
+            if t >= since and severity <= REASON_SEVERITY and text not in out:
+                out.append(text)
+        return out
 
     # ================================================================ background tasks
     async def _periodic(self, period: float, body: Callable[[float], None]) -> None:
@@ -626,11 +710,23 @@ class GroundStation:
             self._send_heartbeat(peer)
 
     def _send_heartbeat(self, peer: Peer) -> None:
+        errors = peer.conn.send_errors
         peer.send(
             mav.MAVLink_heartbeat_message(
                 mav.MAV_TYPE_GCS, mav.MAV_AUTOPILOT_INVALID, 0, 0, mav.MAV_STATE_ACTIVE, 3
             )
         )
+        if peer.conn.send_errors == errors:
+            peer.heartbeat_sent = self._clock()
+
+    def heard_us(self, sysid: int) -> bool:
+        """True once our heartbeats have gone to the vehicle for ``heard_us`` seconds since we
+        first heard it (so it has heard its ground station, unless the link lost them)."""
+        peer = self.routes.get(sysid)
+        r = self.table.rows.get(sysid)
+        if peer is None or r is None:
+            return False
+        return peer.heartbeat_sent - self.table._first_heard[r] >= self.config.heard_us
 
     async def _housekeeping_loop(self) -> None:
         last_rates = [self._clock()]
@@ -864,15 +960,31 @@ class GroundStation:
                 )
             )
 
-        return await run_command(
-            self.expectations,
-            send,
-            sysid,
-            command,
-            timeout=self.config.command_timeout if timeout is None else timeout,
-            retries=self.config.command_retries if retries is None else retries,
-            clock=self._clock,
-        )
+        sent = self._clock()
+        try:
+            return await run_command(
+                self.expectations,
+                send,
+                sysid,
+                command,
+                timeout=self.config.command_timeout if timeout is None else timeout,
+                retries=self.config.command_retries if retries is None else retries,
+                clock=self._clock,
+            )
+        except CommandError as exc:
+            exc.reason = await self._reason(sysid, sent)
+            raise
+
+    async def _reason(self, sysid: int, since: float) -> str:
+        """The vehicle's own words for a refusal: its STATUSTEXT since the command went out
+        (ArduPilot sends it just before the ACK; a lossy link may reorder them)."""
+        texts = self.texts_since(sysid, since)
+        if not texts and self.config.reason_grace > 0:
+            await self.wait_until(
+                lambda: bool(self.texts_since(sysid, since)), self.config.reason_grace, 0.02
+            )
+            texts = self.texts_since(sysid, since)
+        return "; ".join(texts)
 
     def autopilot(self, sysid: int) -> Autopilot:
         return Autopilot.from_heartbeat(int(self.table._autopilot[self.table.row_of(sysid)]))
@@ -901,7 +1013,44 @@ class GroundStation:
         await asyncio.sleep(self.config.offboard_preroll)
 
     async def arm(self, sysid: int) -> MAVLinkMessage:
+        """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""
         return await self.command_long(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+
+    async def arm_when_ready(
+        self,
+        sysid: int,
+        *,
+        timeout: float | None = None,
+        on_refused: Callable[[int, CommandError], None] | None = None,
+    ) -> MAVLinkMessage:
+        """Arm as a real vehicle allows: wait until it has heard our heartbeats (``heard_us``)
+        and reports its pre-arm checks passing (where it reports them), then arm; a refusal
+        that may clear (a GCS failsafe clears at the vehicle's next check after it hears us,
+        an EKF settles) is retried every ``arm_retry_period`` until ``timeout``
+        (``arm_timeout``). Every refusal goes to ``on_refused`` with the vehicle's reason.
+
+        Raises the last CommandError (its ``reason`` is the vehicle's STATUSTEXT) or
+        CommandTimeout. If the pre-arm checks never pass, one attempt is still made, so the
+        vehicle says why."""
+        cfg = self.config
+        deadline = self._clock() + (cfg.arm_timeout if timeout is None else timeout)
+        rows = self.table.rows
+
+        def ready() -> bool:
+            r = rows.get(sysid)
+            return r is not None and self.heard_us(sysid) and self.table._prearm[r] != 0
+
+        await self.wait_until(ready, max(0.0, deadline - self._clock()))
+        while True:
+            try:
+                return await self.arm(sysid)
+            except CommandError as exc:
+                if on_refused is not None:
+                    on_refused(sysid, exc)
+                late = self._clock() + cfg.arm_retry_period > deadline
+                if exc.result not in _RETRYABLE or late:
+                    raise
+            await asyncio.sleep(cfg.arm_retry_period)
 
     async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage:
         """Disarm; ``force`` disarms even in flight (ArduPilot and PX4 magic 21196)."""
@@ -1000,6 +1149,24 @@ class GroundStation:
             lambda: mav.MAVLink_param_request_read_message(sysid & 0xFF, compid, name.encode(), -1),
         )
         return decode_param_value(msg.param_value, msg.param_type, bytewise=self._bytewise(sysid))
+
+    async def get_param_any(self, sysid: int, names: Sequence[str]) -> tuple[str, float | int]:
+        """Read a parameter that has several spellings (ArduPilot 4.7 renamed SYSID_MYGCS to
+        MAV_GCS_SYSID): all are asked at once, the first answer wins. Returns (name, value);
+        raises ParamError when none answers. An autopilot stays silent for a name it does
+        not have, so asking in turn would cost a whole timeout per missing spelling."""
+        tasks = {asyncio.ensure_future(self.get_param(sysid, n)): n for n in names}
+        try:
+            pending = set(tasks)
+            while pending:
+                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
+                for task in done:
+                    if task.exception() is None:
+                        return tasks[task], task.result()
+        finally:
+            for task in tasks:
+                task.cancel()
+        raise ParamError(sysid, " / ".join(names), "no answer for any spelling")
 
     async def set_param(
         self, sysid: int, name: str, value: float, param_type: int | None = None
@@ -1166,6 +1333,13 @@ class GroundStation:
     def local_addresses(self) -> list[Any]:
         """The bound address of each connection (to learn a udpin port opened as 0)."""
         return [conn.local_address for conn in self.connections]
+
+
+def error_reason(exc: BaseException) -> str:
+    """What went wrong for one vehicle, without its id (so vehicles can be grouped)."""
+    text = str(exc)
+    prefix = f"vehicle {getattr(exc, 'sysid', '')}: "
+    return text.removeprefix(prefix) or type(exc).__name__
 
 
 def _message_id(name: str) -> int:

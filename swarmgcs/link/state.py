@@ -60,6 +60,7 @@ _COLUMNS: dict[str, tuple[type | str, tuple[int, ...], object]] = {
     "satellites": (np.int32, (), -1),
     "battery_voltage": (np.float64, (), np.nan),
     "battery_remaining": (np.float64, (), np.nan),
+    "prearm": (np.int8, (), -1),  # SYS_STATUS pre-arm bit: 1 passing, 0 failing, -1 unknown
     "landed_state": (np.int32, (), mav.MAV_LANDED_STATE_UNDEFINED),
     "first_heard": (np.float64, (), np.nan),
     "last_heard": (np.float64, (), np.nan),

@@ -100,7 +100,11 @@ async def _status(args: argparse.Namespace, urls, out: TextIO) -> int:
                 await gcs.wait_for_vehicles(args.count, timeout=args.wait, need_position=True)
         else:
             await asyncio.sleep(args.wait)
+        warned = False
         while True:
+            if gcs.first_duplicate is not None and not warned:
+                print(f"swarmgcs status: warning: {gcs.describe_duplicates()}", file=sys.stderr)
+                warned = True
             text = format_table(gcs.table.states(), gcs.now())
             if args.watch:
                 out.write("\x1b[H\x1b[2J")

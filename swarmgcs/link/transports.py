@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import os
 import socket
 from collections.abc import Callable
@@ -40,12 +41,14 @@ SOCKET_BUFFER_BYTES = 4 << 20
 class Peer:
     """One far end of a connection; what a vehicle's route points at."""
 
-    __slots__ = ("addr", "conn", "seq")
+    __slots__ = ("addr", "conn", "heartbeat_sent", "seq")
 
     def __init__(self, conn: Connection, addr: Any) -> None:
         self.conn = conn
         self.addr = addr
         self.seq = 0
+        self.heartbeat_sent = -math.inf
+        """When our last heartbeat went to this peer (the ground station's clock)."""
 
     def send(self, msg: MAVLinkMessage) -> None:
         """Encode with this peer's next sequence number and send."""
@@ -71,7 +74,9 @@ class Connection:
         self.network = 0
         """The system id space this connection belongs to (vehicle id = network*256 + sysid)."""
         self.taps: list[Callable[[bytes], None]] = []
-        """Called with every datagram (or stream chunk) in and every frame out (a tlog)."""
+        """Called with whole MAVLink frames only (a tlog): every datagram in, every frame
+        completed by a stream read (TCP, serial: a partial frame waits for the rest) and
+        every frame out."""
         self.peers: dict[Any, Peer] = {}
         self.bytes_in = 0
         self.bytes_out = 0
@@ -206,12 +211,14 @@ class _StreamConnection(Connection):
     def _feed(self, data: bytes) -> None:
         self.bytes_in += len(data)
         self.packets_in += 1
-        if self.taps:
-            for tap in self.taps:
-                tap(data)
         msgs = self._parser.feed(data)
-        if msgs:
-            self.sink(self._peer, msgs)
+        if not msgs:
+            return
+        if self.taps:  # whole frames only: a read may end mid-frame (the rest comes next)
+            frames = b"".join(m.get_msgbuf() for m in msgs)
+            for tap in self.taps:
+                tap(frames)
+        self.sink(self._peer, msgs)
 
     def _reset_parser(self) -> None:
         self._parser = self.codec.stream_parser()

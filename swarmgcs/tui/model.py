@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
 from typing import Any, Protocol
@@ -27,6 +27,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
 from scipy.spatial import cKDTree
 
+from swarmgcs.ids import compact_ids
 from swarmgcs.mission import FormationStage, Safety
 
 __all__ = [
@@ -237,22 +238,6 @@ def classify(
     state[nearest < close_m] = VState.TOO_CLOSE
     state[lost] = VState.LOST
     return state, nearest
-
-
-def compact_ids(ids: Iterable[int], limit: int = 6) -> str:
-    """``[1, 2, 3, 7, 9, 10]`` -> ``"1-3, 7, 9-10"``; long lists are cut (``"... (40)"``)."""
-    s = sorted(set(int(i) for i in ids))
-    runs: list[str] = []
-    i = 0
-    while i < len(s):
-        j = i
-        while j + 1 < len(s) and s[j + 1] == s[j] + 1:
-            j += 1
-        runs.append(str(s[i]) if i == j else f"{s[i]}-{s[j]}")
-        i = j + 1
-    if len(runs) > limit:
-        return ", ".join(runs[:limit]) + f", ... ({len(s)})"
-    return ", ".join(runs)
 
 
 # --------------------------------------------------------------------------- history

@@ -119,7 +119,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--origin", default=None, metavar="LAT,LON,ALT",
                         help="mission frame origin (default: the first vehicle's home)")
     parser.add_argument("--system-id", type=int, default=255,
-                        help="our MAVLink system id (default 255, ArduPilot's SYSID_MYGCS)")
+                        help="our MAVLink system id (default 255, as ArduPilot's MAV_GCS_SYSID)")
 
 
 def run(args: argparse.Namespace) -> int:
