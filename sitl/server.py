@@ -677,6 +677,15 @@ class Server:
             if now - deadline > self.max_lag_s:
                 deadline = now
                 st.resyncs += 1
+                if st.resyncs == 1:
+                    # said once: simulated time now runs slower than asked, and a ground
+                    # station that follows it (swarmgcs fly) slows down with it
+                    print(
+                        f"sitl: warning: cannot hold x{self.speedup:g}: simulated time "
+                        f"fell {self.max_lag_s:g} s behind and now runs as fast as it can",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             if now >= next_stats:
                 self._sample(start, sim0, cpu0)
                 if on_stats is not None:

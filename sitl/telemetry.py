@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -31,7 +31,8 @@ from sitl import dynamics
 from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
 
 if TYPE_CHECKING:
-    from sitl.vehicle import Fleet
+    from sitl.geodesy import LocalTangentPlane
+    from sitl.world import World
 
 M = mavlink
 _EPS_S = 1e-6
@@ -130,10 +131,49 @@ def yaw_ned(yaw_enu: np.ndarray) -> np.ndarray:
     return (np.pi / 2.0 - yaw_enu + np.pi) % (2.0 * np.pi) - np.pi
 
 
-class Telemetry:
-    """Stream scheduling and encoding for all vehicles of a :class:`~sitl.vehicle.Fleet`."""
+class TelemetrySource(Protocol):
+    """What :class:`Telemetry` reads of the vehicles it speaks for: exactly these members of
+    :class:`sitl.vehicle.Fleet` (which satisfies it structurally; this module does not import
+    sitl.vehicle, which imports this one). Arrays are (N,) or (N, 3), one row per vehicle, and
+    are read afresh on every access (the Fleet rebinds some of them, e.g. the battery current).
+    """
 
-    def __init__(self, fleet: Fleet, *, tick_s: float) -> None:
+    n: int
+    world: World
+    ltp: LocalTangentPlane
+    unix_epoch_s: float
+    mav: list[mavlink.MAVLink]
+    """One pymavlink encoder per vehicle (frames into the vehicle's outbox)."""
+    mode: np.ndarray
+    armed: np.ndarray
+    landed_state: np.ndarray
+    target: np.ndarray
+    failsafe_gcs: np.ndarray
+    origin_enu: np.ndarray
+    home_enu: np.ndarray
+    battery_current_a: np.ndarray
+
+    @property
+    def now(self) -> float:
+        """s: simulated time."""
+        ...
+
+    def flying(self) -> np.ndarray: ...
+
+    def gps_ok(self) -> np.ndarray: ...
+
+    def prearm_ok(self) -> np.ndarray: ...
+
+    def battery_remaining(self) -> np.ndarray: ...
+
+    def battery_voltage(self) -> np.ndarray: ...
+
+
+class Telemetry:
+    """Stream scheduling and encoding for all vehicles of a :class:`TelemetrySource`
+    (in the simulator, a :class:`~sitl.vehicle.Fleet`)."""
+
+    def __init__(self, fleet: TelemetrySource, *, tick_s: float) -> None:
         self.fleet = fleet
         self.tick_s = tick_s
         n = fleet.n

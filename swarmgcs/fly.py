@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 from swarmgcs import mission as mission_mod
+from swarmgcs.clock import MissionClock, SimulatorClock
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
@@ -217,13 +218,14 @@ async def _wait_ready(gcs: GroundStation, expected: int | None) -> list[int]:
 
 async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
+    # On the embedded SITL mission time is the simulator's own (it may not hold the
+    # speed-up asked); real vehicles fly on the wall clock.
+    clock = SimulatorClock(speedup) if sitl is not None else MissionClock(1.0)
     gcs = GroundStation(
         urls,
         origin=origin,
+        clock=clock,
         system_id=m.swarm.gcs_system_id,
-        heartbeat_period=1.0 / speedup,
-        ardupilot_keepalive=1.0 / speedup,
-        lost_timeout=5.0 / speedup if speedup > 1 else 5.0,
         stream_rates={
             "GLOBAL_POSITION_INT": 1.0 / m.law.T * 2,
             "SYS_STATUS": 1.0,
@@ -252,7 +254,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
             stage_kinds=[s.kind for s in m.stages],
         )
         gcs.add_tap(log.tlog)
-        runner = Runner(m, gcs, ids, log=log, speedup=speedup)
+        runner = Runner(m, gcs, ids, log=log)
         loop = asyncio.get_running_loop()
 
         def on_signal() -> None:

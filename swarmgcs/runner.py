@@ -23,7 +23,6 @@ import asyncio
 import enum
 import math
 import sys
-import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -42,6 +41,8 @@ HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
 TAKEOFF_BAND_M = 0.5
 """m: a vehicle has taken off when it is this close to the take-off altitude."""
+DESCENT_POLL_S = 0.5
+"""s (mission): how often a descending swarm is checked for touchdown and disarm."""
 REPORT_PERIOD_S = 1.0
 """s (wall): vehicles' messages and arming refusals are printed grouped at most this often."""
 GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
@@ -139,7 +140,6 @@ class Runner:
     gcs: GroundStation
     sysids: list[int]
     log: FlightLog | None = None
-    speedup: float = 1.0
     out: TextIO = field(default=sys.stdout)
     on_event: Callable[[str, dict[str, Any]], None] | None = None
     status: Status = field(default_factory=Status)
@@ -148,9 +148,11 @@ class Runner:
 
     def __post_init__(self) -> None:
         self.law = self.mission.law
-        self.period_wall = self.law.T / self.speedup
+        self.clock = self.gcs.clock
+        """Mission time, shared with the link (and the TUI): the simulator's own when the
+        ground station follows one, so a slow simulator slows the mission, not distorts it."""
         self._requests: asyncio.Queue[Request] = asyncio.Queue()
-        self._t0 = time.monotonic()
+        self._t0 = self.clock.now()
         self._last_progress = 0.0
         self.status.vehicles = len(self.sysids)
         self.rows = self.gcs.table.rows_of(self.sysids)
@@ -162,12 +164,18 @@ class Runner:
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
 
     # ---- time and events -------------------------------------------------------------
+    @property
+    def speedup(self) -> float:
+        """Mission seconds per wall second asked of the clock (the SITL's --speedup)."""
+        return self.clock.speedup
+
     def now(self) -> float:
-        """s of mission time (simulated time when the SITL runs faster than the wall)."""
-        return (time.monotonic() - self._t0) * self.speedup
+        """s of mission time since the runner was made."""
+        return self.clock.now() - self._t0
 
     async def sleep(self, seconds: float) -> None:
-        await asyncio.sleep(seconds / self.speedup)
+        """Sleep ``seconds`` of mission time."""
+        await self.clock.sleep(seconds)
 
     def emit(self, kind: str, text: str = "", **fields: Any) -> None:
         """A runner event: to the log, to the TUI (on_event) and, for people, the terminal."""
@@ -370,6 +378,8 @@ class Runner:
         self.emit("armed", f"{len(ids)} vehicles armed")
         await fleet.takeoff(stage.altitude, ids)
         self.emit("takeoff", f"taking off to {stage.altitude:g} m")
+        climb_start = self.now()  # settle counts the climb, not the command exchange
+        pacer = self.clock.pacer(self.law.T)
         while True:
             await self._handle_requests()
             z = self.positions()[:, 2]
@@ -382,8 +392,8 @@ class Runner:
                 res.note = f"timed out: {int((~up).sum())} vehicles not at {stage.altitude:g} m"
                 break
             self._progress()
-            await self.sleep(self.law.T)
-        res.settle_s = round(self.now() - start, 2)
+            self.status.overruns += await pacer.wait()
+        res.settle_s = round(self.now() - climb_start, 2)
         res.duration_s = self.now() - start
         self.hold_all()
         return res
@@ -486,8 +496,7 @@ class Runner:
         overshoot = 0.0
         rms = math.nan
         ids = np.asarray(self.sysids)
-        period = self.period_wall
-        deadline = time.monotonic()
+        pacer = self.clock.pacer(law.T)
         while True:
             if await self._handle_requests() == "skip":
                 res.note = "skipped by the operator"
@@ -508,7 +517,7 @@ class Runner:
             v = self.velocities()
             t = self.now()
             if self.status.paused:
-                paused_s += period * self.speedup
+                paused_s += law.T
                 p_d, v_d = self._pause_hold, np.zeros_like(p)
             else:
                 u = control.formation_velocity(p, v, goals_of, law, members=members)
@@ -534,7 +543,7 @@ class Runner:
                 res.note = f"timed out after {stage.timeout:g} s at RMS error {rms:.2f} m"
                 break
             self._progress()
-            deadline = await self._wait_tick(deadline, period)
+            self.status.overruns += await pacer.wait()
         res.final_rms_m = round(rms, 3)
         res.max_overshoot_m = round(overshoot, 3)
         res.duration_s = self.now() - start
@@ -575,17 +584,6 @@ class Runner:
             )
         return members, goals_of, starts
 
-    async def _wait_tick(self, deadline: float, period: float) -> float:
-        """Sleep to the next absolute deadline; count the ticks missed (overruns)."""
-        deadline += period
-        now = time.monotonic()
-        if now > deadline:
-            missed = int((now - deadline) // period) + 1
-            self.status.overruns += missed
-            deadline += missed * period
-        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
-        return deadline
-
     async def _land(self, stage: LandStage) -> StageResult:
         res = StageResult(stage.name, stage.kind)
         start = self.now()
@@ -615,6 +613,7 @@ class Runner:
             )
         self.emit("descend", f"{how} sent to {len(res.succeeded)} vehicles")
         start = self.now()
+        pacer = self.clock.pacer(DESCENT_POLL_S)
         while self.now() - start < timeout:
             await self._handle_requests_descending()
             self._record_tick(self.positions(), None, descending=True)
@@ -622,7 +621,7 @@ class Runner:
                 self.emit("landed", f"all {self._landed_count()} vehicles landed and disarmed")
                 return True
             self._progress()
-            await self.sleep(0.5)
+            await pacer.wait()
         return False
 
     # ---- metrics, log, progress ----------------------------------------------------------
@@ -676,7 +675,7 @@ class Runner:
             self.emit("statustext", f"vehicles {compact_ids(ids)}: {text}", sysids=ids)
 
     def _progress(self) -> None:
-        wall = time.monotonic()
+        wall = self.clock.wall()
         if wall - self._last_progress < 1.0:
             return
         self._last_progress = wall

@@ -12,6 +12,8 @@ from sitl.environment import GpsNoise, Wind
 from sitl.params import load_airframe
 from sitl.world import Motors, World
 
+pytestmark = pytest.mark.slow  # long simulations of the cascade (tens of simulated seconds)
+
 RATE = 400.0
 
 

@@ -281,6 +281,7 @@ def test_ideal_tracking_ground_to_square_then_triangle():
     assert sep >= min(first.closest_approach_m, second.closest_approach_m) - 1e-6
 
 
+@pytest.mark.slow
 def test_separation_over_many_random_starts_is_at_least_the_plans():
     """Honest numbers over 20 random starts at the design's gains. Repulsion only
     starts at r_s = 3 m, so it cannot keep every pair at 3 m: where the straight-line
@@ -302,6 +303,7 @@ def test_separation_over_many_random_starts_is_at_least_the_plans():
     assert sum(s >= 3.0 for s in seps) >= 15
 
 
+@pytest.mark.slow
 def test_a_wider_stronger_repulsion_keeps_3m_over_the_same_starts():
     """r_s = 4 m, alpha = 30 m/s (spacing 5 m still clears r_s): every one of the 20
     flights keeps 3 m, with the same settling (measured worst 3.005 m)."""

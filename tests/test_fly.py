@@ -42,6 +42,7 @@ def paper_flight(tmp_path_factory):
     return out, _only_flight(log_dir)
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_papers_scenario_flies_and_lands(paper_flight):
     out, flight = paper_flight
@@ -62,6 +63,7 @@ def test_the_papers_scenario_flies_and_lands(paper_flight):
     assert "link budget" in out.stdout
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_the_flight_log_is_complete(paper_flight):
     _, flight = paper_flight
@@ -118,6 +120,7 @@ def test_a_bad_mission_exits_2_with_one_line_and_nothing_armed(tmp_path, old, ne
     assert not (tmp_path / "logs").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
     proc = subprocess.Popen(
@@ -159,6 +162,7 @@ def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
     assert read_record(flight).scalars["t"].size > 50
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeypatch):
     """A bug in the law mid-formation: the runner says so and brings the swarm down."""
@@ -166,6 +170,7 @@ def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeyp
     import io
 
     from swarmgcs import control, mission
+    from swarmgcs.clock import SimulatorClock
     from swarmgcs.fly import EmbeddedSitl
     from swarmgcs.link.gcs import GroundStation
     from swarmgcs.runner import Runner
@@ -181,16 +186,10 @@ def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeyp
         raise RuntimeError("boom")
 
     async def fly():
-        async with GroundStation(
-            sitl.urls,
-            origin=m.sitl.home,
-            heartbeat_period=0.25,
-            ardupilot_keepalive=0.25,
-            lost_timeout=1.25,
-        ) as gcs:
+        async with GroundStation(sitl.urls, origin=m.sitl.home, clock=SimulatorClock(4.0)) as gcs:
             ids = await gcs.wait_ready(count=4, timeout=30, min_fix=3)
             monkeypatch.setattr(control, "formation_velocity", broken)
-            runner = Runner(m, gcs, ids, speedup=4.0, out=io.StringIO())
+            runner = Runner(m, gcs, ids, out=io.StringIO())
             return await runner.run(), runner.out.getvalue()
 
     try:

@@ -8,6 +8,7 @@ import itertools
 import time
 from pathlib import Path
 
+import pytest
 from fakevehicle import HOME, FakeFleet, FakeVehicle, FleetThread, free_port_block
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
@@ -15,6 +16,8 @@ from swarmgcs import cli
 from swarmgcs.geo import MissionFrame
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link import CommandError, EventKind, GroundStation, MavResult
+
+pytestmark = pytest.mark.slow  # fake vehicles over real UDP, in real time
 
 ORIGIN = MissionFrame(*HOME)
 

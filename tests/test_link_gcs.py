@@ -32,6 +32,8 @@ from swarmgcs.link import (
     UnknownVehicleError,
 )
 
+pytestmark = pytest.mark.slow  # fake vehicles over real UDP, in real time
+
 ORIGIN = MissionFrame(HOME[0], HOME[1], HOME[2])
 
 

@@ -15,6 +15,8 @@ from swarmgcs.link.status import format_table
 from swarmgcs.link.transports import SerialConnection
 from swarmgcs.link.urls import parse_url
 
+pytestmark = pytest.mark.slow  # fake vehicles over real UDP, in real time
+
 
 def test_status_prints_the_five_vehicles_of_a_port_range(capsys):
     ports = free_port_block(5)

@@ -31,6 +31,8 @@ from pymavlink import mavutil
 from swarmgcs.link import ports
 from swarmgcs.link.ports import free_udp_block
 
+pytestmark = pytest.mark.slow  # the simulator process over real sockets, in real time
+
 REPO = Path(__file__).resolve().parents[1]
 M = mavutil.mavlink
 VEHICLE_LINE = re.compile(

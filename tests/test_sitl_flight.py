@@ -17,6 +17,8 @@ import pymap3d
 import pytest
 from test_sitl_cli import Gcs, M, enu_of, sitl_processes
 
+pytestmark = pytest.mark.slow  # real-time flights over real sockets
+
 
 @pytest.fixture
 def sitl_factory():

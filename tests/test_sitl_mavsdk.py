@@ -20,6 +20,8 @@ from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync  # noqa: E402
 
+pytestmark = pytest.mark.slow  # real-time flights over real sockets
+
 
 @pytest.fixture
 def sitl_factory():

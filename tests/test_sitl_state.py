@@ -18,6 +18,8 @@ from test_sitl_cli import REPO, Gcs, M, free_base_port, sitl_processes
 from sitl import cli, paramstore
 from sitl.paramstore import ParamStore, StateError
 
+pytestmark = pytest.mark.slow  # the simulator process, restarted, in real time
+
 
 @pytest.fixture
 def sitl_factory():

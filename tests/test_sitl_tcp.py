@@ -27,6 +27,8 @@ from sitl.server import Server, TcpVehiclePorts, parse_stream
 from sitl.vehicle import Fleet
 from sitl.world import World
 
+pytestmark = pytest.mark.slow  # the simulator process over real TCP, in real time
+
 GUIDED, STABILIZE = 4, 0
 ARMED = M.MAV_MODE_FLAG_SAFETY_ARMED
 BYTE_PAUSE_S = 0.003

@@ -24,6 +24,8 @@ from sitl.server import Link, LinkStats, Server, parse_datagram
 from sitl.vehicle import FS_GCS_CHECK_PERIOD_S, PARAM_INDEX, PARAMS, Fleet
 from sitl.world import Motors, World
 
+pytestmark = pytest.mark.slow  # real-time flights over real sockets
+
 M = mavlink
 HOME = (-35.363262, 149.165237, 584.0)
 FRAME = load_airframe("f450")

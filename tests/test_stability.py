@@ -137,6 +137,7 @@ def test_the_default_law_is_ok_and_its_gain_does_not_grow_with_n(T):
     assert require_stable(LawParams(), 20, T=T).verdict == "ok"
 
 
+@pytest.mark.slow
 def test_the_verdicts_agree_with_flight_through_the_pd():
     """k_f = 20 at T = 0.1 s diverges; the suggested k_f settles cleanly; the check's
     divergence boundary separates decaying from growing flight."""

@@ -27,12 +27,15 @@ import pytest
 
 from swarmgcs import fly
 from swarmgcs import mission as mission_mod
+from swarmgcs.clock import SimulatorClock
 from swarmgcs.flightlog import read_events
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.runner import Command, Request, Runner
 from swarmgcs.tui.app import FlySession, SwarmApp
 from swarmgcs.tui.model import LiveSource
 from swarmgcs.tui.monitor import LinkCommands
+
+pytestmark = pytest.mark.slow  # real-time flights over real sockets
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEEDUP = 4.0
@@ -145,8 +148,7 @@ class Flight:
 def ground_station(m: mission_mod.Mission, urls: str) -> GroundStation:
     """As ``swarmgcs fly`` builds it for the embedded SITL."""
     return GroundStation(
-        urls, origin=m.sitl.home, system_id=255, heartbeat_period=1.0 / SPEEDUP,
-        ardupilot_keepalive=1.0 / SPEEDUP, lost_timeout=5.0 / SPEEDUP,
+        urls, origin=m.sitl.home, system_id=255, clock=SimulatorClock(SPEEDUP),
         stream_rates={"GLOBAL_POSITION_INT": 20.0, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0,
                       "EXTENDED_SYS_STATE": 2.0},
     )
@@ -161,7 +163,7 @@ async def flying(path: Path, tmp_path: Path, **session_kw) -> AsyncIterator[Flig
     try:
         async with ground_station(m, sitl.urls) as gcs:
             ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
-            runner = Runner(m, gcs, ids, speedup=SPEEDUP, out=io.StringIO())
+            runner = Runner(m, gcs, ids, out=io.StringIO())
             async with FlySession(runner, **session_kw) as session:
                 yield Flight(session, runner, gcs, ids)
     finally:

@@ -80,6 +80,7 @@ def test_snapshot_monitor_mode_sorted_by_state_with_a_selection(snap_compare):
 
 
 # ------------------------------------------------------------------------ keys -> requests
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 @pytest.mark.parametrize(
     ("keys", "expected"),
     [
@@ -104,6 +105,7 @@ def test_keys_send_requests(keys, expected):
     assert rec.requests == expected
 
 
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 def test_disarm_on_the_ground_needs_only_a_confirmation():
     snap = demo_snapshot(20)
     on_ground = snap.on_ground.copy()
@@ -123,6 +125,7 @@ def test_disarm_on_the_ground_needs_only_a_confirmation():
     assert rec.requests == [Request(Command.DISARM, (1, 2), force=False)]
 
 
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 def test_monitor_mode_offers_only_the_safe_commands():
     app, rec = make_app(monitor=True)
     seen = {}
@@ -142,6 +145,7 @@ def test_monitor_mode_offers_only_the_safe_commands():
     assert rec.requests == [Request(Command.RTL_ALL)]
 
 
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 def test_command_palette_runs_the_same_commands():
     app, rec = make_app()
 
@@ -160,6 +164,7 @@ def test_command_palette_runs_the_same_commands():
     assert rec.requests == [Request(Command.LAND_ALL)]
 
 
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 def test_quit_asks_when_vehicles_fly_and_not_when_they_are_down():
     app, rec = make_app(monitor=True)
     state = {}
@@ -188,6 +193,7 @@ def test_quit_asks_when_vehicles_fly_and_not_when_they_are_down():
     assert state["running"] is False and rec.requests == []
 
 
+@pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
 def test_the_view_refreshes_at_5_hz_with_1000_vehicles():
     app, _ = make_app(demo_snapshot(1000))
     out = {}

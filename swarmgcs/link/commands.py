@@ -19,6 +19,8 @@ from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from swarmgcs.clock import MissionClock
+
 __all__ = [
     "CommandError",
     "CommandTimeout",
@@ -176,17 +178,20 @@ async def run_command(
     *,
     timeout: float,
     retries: int,
-    clock: Callable[[], float],
+    clock: MissionClock | Callable[[], float],
     progress_timeout: float | None = None,
 ) -> Any:
     """Send a command and wait for its COMMAND_ACK; return the ACK when ACCEPTED.
 
     ``send(attempt)`` puts attempt 0, 1, ... on the wire (COMMAND_LONG's confirmation).
-    Each attempt waits ``timeout`` seconds of ``clock``; after ``retries`` resends the
+    Each attempt waits ``timeout`` seconds of ``clock`` (a MissionClock, or a callable
+    giving seconds of the loop's own clock); after ``retries`` resends the
     command times out. IN_PROGRESS stops the resends and waits up to ``progress_timeout``
     (default 10 * timeout) after each progress report for the final result.
     Raises CommandError(result) or CommandTimeout.
     """
+    if not isinstance(clock, MissionClock):
+        clock = MissionClock(1.0, wall=clock)
     key = ("ack", sysid, command)
     progress_timeout = 10.0 * timeout if progress_timeout is None else progress_timeout
     attempts = 0
@@ -196,19 +201,18 @@ async def run_command(
             while attempts <= retries:
                 send(attempts)
                 attempts += 1
-                deadline = clock() + timeout
+                deadline = clock.now() + timeout
                 while True:
-                    remaining = deadline - clock()
+                    remaining = deadline - clock.now()
                     if remaining <= 0:
                         break
-                    done, _ = await asyncio.wait({fut}, timeout=remaining)
-                    if not done:
+                    if not await clock.wait({fut}, remaining):
                         continue  # re-check the clock: it, not the sleep, decides
                     ack = fut.result()
                     result = MavResult(ack.result)
                     if result is MavResult.IN_PROGRESS:
                         fut = expectations.expect(key)
-                        deadline = clock() + progress_timeout
+                        deadline = clock.now() + progress_timeout
                         retries = -1  # no more resends: the vehicle is working on it
                         continue
                     if result is MavResult.ACCEPTED:

@@ -37,6 +37,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
+from swarmgcs.clock import MissionClock, every
 from swarmgcs.geo import MissionFrame
 from swarmgcs.ids import grouped_lines
 
@@ -116,7 +117,8 @@ def _default_streams() -> dict[str, float]:
 
 @dataclass
 class LinkConfig:
-    """Settings of the link layer (times in seconds of the monotonic clock)."""
+    """Settings of the link layer (times in seconds of mission time: the same at any
+    speed-up, which belongs to the ground station's clock)."""
 
     system_id: int = 255
     """Our MAVLink system id; ArduPilot's GCS failsafe listens to MAV_GCS_SYSID (SYSID_MYGCS
@@ -335,7 +337,7 @@ class GroundStation:
         networks: Sequence[str | Sequence[str]] | None = None,
         origin: MissionFrame | tuple[float, float, float] | None = None,
         config: LinkConfig | None = None,
-        clock: Callable[[], float] | None = None,
+        clock: MissionClock | Callable[[], float] | None = None,
         **overrides: Any,
     ) -> None:
         cfg = config or LinkConfig()
@@ -384,8 +386,13 @@ class GroundStation:
         self._listeners: list[Callable[[LinkEvent], None]] = []
         self._taps: list[Callable[[bytes], None]] = []
         self._param_types: dict[tuple[int, str], int] = {}
-        self._clock_arg = clock
-        self._clock: Callable[[], float] = clock or _unstarted_clock
+        if not isinstance(clock, MissionClock):
+            clock = MissionClock(1.0, wall=clock)
+        self.clock: MissionClock = clock
+        """Mission time: every period and timeout of the link is measured on it."""
+        self._clock: Callable[[], float] = clock.now
+        self._observe: Callable[[float], None] | None = getattr(clock, "observe", None)
+        """A clock that follows a simulator is told the simulated time of each position."""
         self._t0 = 0.0
         self._tg: asyncio.TaskGroup | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -405,9 +412,6 @@ class GroundStation:
 
     # ================================================================ lifecycle
     async def __aenter__(self) -> GroundStation:
-        loop = asyncio.get_running_loop()
-        if self._clock_arg is None:
-            self._clock = loop.time
         self._t0 = self._clock()
         self._closing = False
         self._tg = asyncio.TaskGroup()
@@ -439,6 +443,10 @@ class GroundStation:
                 await tg.__aexit__(None, None, None)
         return False
 
+    def codec_of(self, network: int) -> Codec:
+        """The codec of a network (one per system id space)."""
+        return self._codec_of(network)
+
     def _codec_of(self, network: int) -> Codec:
         codec = self.codecs.get(network)
         if codec is None:
@@ -467,6 +475,22 @@ class GroundStation:
                 self._send_heartbeat(peer)
         return out
 
+    async def attach(self, conn: Connection, network: int = 0) -> Connection:
+        """Add a connection made elsewhere (an in-memory link in the fast lane): built with
+        ``codec_of(network)`` and ``sink``, opened here."""
+        conn.network = network
+        conn.taps = self._taps
+        await conn.open()
+        self.connections.append(conn)
+        if conn.needs_runner:
+            self._spawn(conn.run())
+        return conn
+
+    @property
+    def sink(self) -> Callable[[Peer, list[MAVLinkMessage]], None]:
+        """Where a connection hands the messages it decoded."""
+        return self._on_messages
+
     def _spawn(self, coro: Awaitable[Any]) -> asyncio.Task[Any] | None:
         if self._tg is None or self._closing:
             coro.close()  # type: ignore[attr-defined]
@@ -477,7 +501,7 @@ class GroundStation:
         return task
 
     def now(self) -> float:
-        """The ground station's monotonic clock (seconds)."""
+        """s of mission time (the ground station's clock)."""
         return self._clock()
 
     # ================================================================ events
@@ -629,6 +653,8 @@ class GroundStation:
         t._heading[row] = m.hdg * 0.01 if m.hdg != _UINT16_MAX else _NAN
         t._last_position[row] = now
         t.position_version += 1
+        if self._observe is not None:
+            self._observe(m.time_boot_ms * 1e-3)
         if t.frame is None and self.config.auto_origin:
             home = (m.alt - m.relative_alt) * 1e-3
             self.set_origin(m.lat * 1e-7, m.lon * 1e-7, home)
@@ -686,14 +712,7 @@ class GroundStation:
     # ================================================================ background tasks
     async def _periodic(self, period: float, body: Callable[[float], None]) -> None:
         """Run body(now) every period on absolute deadlines (no drift, no catch-up burst)."""
-        deadline = self._clock()
-        while True:
-            now = self._clock()
-            body(now)
-            deadline += period
-            if deadline < now:
-                deadline = now + period
-            await asyncio.sleep(max(0.0, deadline - self._clock()))
+        await every(self.clock, period, body)
 
     async def _heartbeat_loop(self) -> None:
         await self._periodic(self.config.heartbeat_period, self._heartbeat_tick)
@@ -859,13 +878,7 @@ class GroundStation:
         self, predicate: Callable[[], bool], timeout: float, poll: float = 0.05
     ) -> bool:
         """Poll ``predicate`` until it holds (True) or ``timeout`` passes (False)."""
-        deadline = self._clock() + timeout
-        while True:
-            if predicate():
-                return True
-            if self._clock() >= deadline:
-                return False
-            await asyncio.sleep(poll)
+        return await self.clock.wait_until(predicate, timeout, poll)
 
     async def wait_for_vehicles(
         self,
@@ -969,7 +982,7 @@ class GroundStation:
                 command,
                 timeout=self.config.command_timeout if timeout is None else timeout,
                 retries=self.config.command_retries if retries is None else retries,
-                clock=self._clock,
+                clock=self.clock,
             )
         except CommandError as exc:
             exc.reason = await self._reason(sysid, sent)
@@ -1010,7 +1023,7 @@ class GroundStation:
         if math.isnan(t._lat[r]):
             raise LinkError(f"vehicle {sysid}: no position yet to hold while entering OFFBOARD")
         self.hold_position([sysid])
-        await asyncio.sleep(self.config.offboard_preroll)
+        await self.clock.sleep(self.config.offboard_preroll)
 
     async def arm(self, sysid: int) -> MAVLinkMessage:
         """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""
@@ -1050,7 +1063,7 @@ class GroundStation:
                 late = self._clock() + cfg.arm_retry_period > deadline
                 if exc.result not in _RETRYABLE or late:
                     raise
-            await asyncio.sleep(cfg.arm_retry_period)
+            await self.clock.sleep(cfg.arm_retry_period)
 
     async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage:
         """Disarm; ``force`` disarms even in flight (ArduPilot and PX4 magic 21196)."""
@@ -1131,8 +1144,7 @@ class GroundStation:
                 fut = self.expectations.expect(key)
                 try:
                     self._route(sysid).send(make())
-                    done, _ = await asyncio.wait({fut}, timeout=timeout)
-                    if done:
+                    if await self.clock.wait({fut}, timeout):
                         return fut.result()
                 finally:
                     self.expectations.discard(key, fut)
@@ -1348,6 +1360,3 @@ def _message_id(name: str) -> int:
     except AttributeError:
         raise ValueError(f"no MAVLink message named {name!r}") from None
 
-
-def _unstarted_clock() -> float:
-    raise RuntimeError("the ground station's clock starts with `async with GroundStation(...)`")

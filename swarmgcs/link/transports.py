@@ -24,6 +24,7 @@ from .urls import ConnectionURL, Scheme
 
 __all__ = [
     "Connection",
+    "MemoryConnection",
     "Peer",
     "SerialConnection",
     "TcpConnection",
@@ -99,6 +100,17 @@ class Connection:
     def write(self, data: bytes, addr: Any = None) -> None:
         raise NotImplementedError
 
+    def _datagram(self, data: bytes, peer: Peer) -> None:
+        """One datagram in from ``peer`` (whole frames): counted, tapped, decoded, sunk."""
+        self.bytes_in += len(data)
+        self.packets_in += 1
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+        msgs = self.codec.decode(data)
+        if msgs:
+            self.sink(peer, msgs)
+
     def close(self) -> None:
         self.closed = True
 
@@ -148,19 +160,12 @@ class UdpConnection(Connection, asyncio.DatagramProtocol):
 
     # asyncio.DatagramProtocol
     def datagram_received(self, data: bytes, addr: Any) -> None:
-        self.bytes_in += len(data)
-        self.packets_in += 1
-        if self.taps:
-            for tap in self.taps:
-                tap(data)
         peer = self._fixed_peer
         if peer is None:
             peer = self.peers.get(addr)
             if peer is None:
                 peer = self.peers[addr] = Peer(self, addr)
-        msgs = self.codec.decode(data)
-        if msgs:
-            self.sink(peer, msgs)
+        self._datagram(data, peer)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable on udpout while the vehicle is away: count, carry on
@@ -394,6 +399,42 @@ class SerialConnection(_StreamConnection):
             with contextlib.suppress(Exception):
                 self._serial.close()
             self._serial = None
+
+
+class MemoryConnection(Connection):
+    """An in-process link: datagrams handed over by function calls, for tests that join
+    the ground station to a simulator in the same process (the fast lane). ``deliver`` is
+    the far end's send (bytes and the sender's address, e.g. a vehicle index); what the
+    ground station writes goes to ``far_end(data, addr)``. Like ``udpin``: a peer per
+    address heard, answered at that address."""
+
+    def __init__(
+        self, name: str, codec: Codec, sink: Sink, far_end: Callable[[bytes, Any], None]
+    ) -> None:
+        super().__init__(ConnectionURL(Scheme.MEMORY, host=name), codec, sink)
+        self.far_end = far_end
+
+    async def open(self) -> None:
+        return None
+
+    def deliver(self, data: bytes, addr: Any) -> None:
+        """One datagram from the far end, from ``addr``."""
+        if self.closed:
+            return
+        peer = self.peers.get(addr)
+        if peer is None:
+            peer = self.peers[addr] = Peer(self, addr)
+        self._datagram(data, peer)
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        if self.closed:
+            self.send_errors += 1
+            return
+        self.bytes_out += len(data)
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+        self.far_end(data, addr)
 
 
 def open_connection(url: ConnectionURL, codec: Codec, sink: Sink) -> Connection:

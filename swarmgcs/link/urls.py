@@ -38,6 +38,8 @@ class Scheme(Enum):
     UDPOUT = "udpout"
     TCP = "tcp"
     SERIAL = "serial"
+    MEMORY = "memory"
+    """An in-process link (transports.MemoryConnection); never parsed from a string."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,6 +59,8 @@ class ConnectionURL:
     def __str__(self) -> str:
         if self.scheme is Scheme.SERIAL:
             return f"{self.device},{self.baud}"
+        if self.scheme is Scheme.MEMORY:
+            return f"memory:{self.host}"
         return f"{self.scheme.value}:{self.host}:{self.port}"
 
     @property

@@ -4,7 +4,7 @@ Passive view: a 5 Hz timer takes one :class:`~swarmgcs.tui.model.Snapshot` from 
 source and hands it to every widget; nothing else reads the runner or the link. Commands
 (keys, buttons, the command palette) become a :class:`~swarmgcs.runner.Request` passed to
 ``commands.request`` -- the runner's own queue, the path the CLI's Ctrl-C takes -- or,
-without a mission, :class:`~swarmgcs.tui.monitor.LinkCommands`. The runner runs in its
+without a mission, :class:`~swarmgcs.tui.commands.LinkCommands`. The runner runs in its
 own asyncio task beside the app (:func:`fly_with_tui`), so closing or crashing the TUI
 never stops the mission: the vehicles are then held and landed as on Ctrl-C.
 
@@ -34,8 +34,8 @@ from textual.widgets import Button, Footer, Label, Static
 
 from swarmgcs.runner import Command, Request
 
+from .commands import LinkCommands
 from .model import Snapshot, SnapshotSource, compact_ids
-from .monitor import LinkCommands
 from .widgets import EventPane, StatusBar, SwarmMap, TimePlot, VehicleGrid
 
 __all__ = ["FLY_COMMANDS", "ConfirmScreen", "FlySession", "SwarmApp", "fly_with_tui"]

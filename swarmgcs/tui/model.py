@@ -423,8 +423,9 @@ class LiveSource:
         return float(self.gcs.now() - self._t0)
 
     def _to_mission(self, gcs_time: float) -> float:
-        speedup = float(getattr(self.runner, "speedup", 1.0) or 1.0)
-        return self.now() - (self.gcs.now() - gcs_time) * speedup
+        """A ground-station time -> this view's mission time (one clock: only the origin
+        differs)."""
+        return self.now() - (self.gcs.now() - gcs_time)
 
     def ticks(self) -> int:
         """The runner's tick count (the app paces its frames on it)."""

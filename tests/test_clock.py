@@ -1,0 +1,90 @@
+"""Mission time (swarmgcs/clock.py) on a fake wall clock and on the virtual-time loop."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+from virtualtime import run_virtual
+
+from swarmgcs.clock import MissionClock, Pacer, SimulatorClock
+
+
+class FakeWall:
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def test_mission_clock_runs_speedup_times_the_wall():
+    wall = FakeWall()
+    clock = MissionClock(10.0, wall=wall)
+    t0 = clock.now()
+    wall.t += 0.5
+    assert clock.now() - t0 == pytest.approx(5.0)
+    assert clock.wall_delay(5.0) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="greater than 0"):
+        MissionClock(0.0)
+
+
+def test_simulator_clock_follows_the_simulator_and_never_runs_ahead_or_back():
+    wall = FakeWall()
+    clock = SimulatorClock(10.0, wall=wall, lead_s=0.25)
+    assert clock.now() == 0.0  # nothing heard yet: x10 from zero at its first reading
+    wall.t += 0.1
+    assert clock.now() == pytest.approx(1.0)
+    clock.observe(3.0)  # the simulator says 3 s
+    assert clock.now() == pytest.approx(3.0)
+    wall.t += 0.01  # 0.1 s of mission time at x10
+    assert clock.now() == pytest.approx(3.1)
+    wall.t += 1.0  # the simulator stalls: the clock stops 0.25 s past what it said
+    assert clock.now() == pytest.approx(3.25)
+    assert clock.behind() == pytest.approx(10.1 - 0.25)
+    clock.observe(2.0)  # an older report changes nothing
+    assert clock.now() == pytest.approx(3.25)
+    clock.observe(3.1)  # newer but below what was shown: the clock does not go back
+    assert clock.now() == pytest.approx(3.25)
+    wall.t += 0.05
+    assert clock.now() == pytest.approx(3.35)
+
+
+def test_pacer_keeps_absolute_deadlines_and_counts_missed_ones():
+    async def body() -> tuple[list[float], int]:
+        loop = asyncio.get_running_loop()
+        clock = MissionClock(4.0)  # 0.1 s of mission is 25 ms of the loop's clock
+        pacer = Pacer(clock, 0.1)
+        times = []
+        for k in range(5):
+            if k == 2:
+                await asyncio.sleep(0.06)  # 0.24 s of mission: two deadlines missed
+            await pacer.wait()
+            times.append(round(clock.now(), 6))
+        return times, pacer.missed, loop.time()
+
+    times, missed, _ = run_virtual(body())
+    t0 = times[0] - 0.1
+    assert missed == 2
+    # on the grid of 0.1 s from the start, no drift, no burst after the stall
+    offsets = [round((t - t0) / 0.1, 6) for t in times]
+    assert offsets == [1.0, 2.0, 5.0, 6.0, 7.0]
+
+
+def test_sleep_and_wait_are_in_mission_seconds():
+    async def body() -> tuple[float, float, bool]:
+        loop = asyncio.get_running_loop()
+        clock = MissionClock(20.0)
+        w0 = loop.time()
+        await clock.sleep(10.0)
+        slept = loop.time() - w0
+        fut = loop.create_future()
+        loop.call_later(0.1, fut.set_result, 1)  # 2 s of mission
+        w1 = loop.time()
+        done = await clock.wait({fut}, 1.0)  # gives up after 1 s of mission (0.05 s)
+        waited = loop.time() - w1
+        return slept, waited, bool(done)
+
+    slept, waited, done = run_virtual(body())
+    assert slept == pytest.approx(0.5)
+    assert waited == pytest.approx(0.05, abs=1e-3) and not done
