@@ -258,7 +258,7 @@ _INT_LIMITS = {_I8: (-128, 127), _I16: (-32768, 32767), _I32: (-(2**31), 2**31 -
 
 
 @dataclass(frozen=True)
-class Command:
+class VehicleCommand:
     """COMMAND_LONG and COMMAND_INT, made one shape (x, y in degrees times 1e7 when is_int)."""
 
     command: int
@@ -394,7 +394,7 @@ class Fleet:
             mavlink.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._on_request_data_stream,
             mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
         }
-        self._commands: dict[int, Callable[[int, Command], int]] = {
+        self._commands: dict[int, Callable[[int, VehicleCommand], int]] = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
             mavlink.MAV_CMD_NAV_TAKEOFF: self._cmd_takeoff,
             mavlink.MAV_CMD_NAV_LAND: lambda i, c: self._cmd_mode(i, Mode.LAND),
@@ -517,7 +517,7 @@ class Fleet:
 
     # ---- commands ------------------------------------------------------------------------
     def _on_command_long(self, i: int, msg) -> None:
-        c = Command(
+        c = VehicleCommand(
             msg.command,
             msg.param1,
             msg.param2,
@@ -532,7 +532,7 @@ class Fleet:
         self._run_command(i, c)
 
     def _on_command_int(self, i: int, msg) -> None:
-        c = Command(
+        c = VehicleCommand(
             msg.command,
             msg.param1,
             msg.param2,
@@ -546,7 +546,7 @@ class Fleet:
         )
         self._run_command(i, c)
 
-    def _run_command(self, i: int, c: Command) -> None:
+    def _run_command(self, i: int, c: VehicleCommand) -> None:
         handler = self._commands.get(c.command)
         result = UNSUPPORTED if handler is None else handler(i, c)
         self.ack(i, c.command, result, c.source)
@@ -561,7 +561,7 @@ class Fleet:
         """One STATUSTEXT from vehicle i."""
         self.mav[i].statustext_send(severity, text[:MAX_TEXT].encode(), 0, 0)
 
-    def _cmd_arm_disarm(self, i: int, c: Command) -> int:
+    def _cmd_arm_disarm(self, i: int, c: VehicleCommand) -> int:
         if c.param1 == 1.0:
             return self.arm(i, force=c.param2 == FORCE_ARM)
         if c.param1 == 0.0:
@@ -623,7 +623,7 @@ class Fleet:
         self.epoch[i] += 1
         self.text(i, SEVERITY_INFO, "Disarming motors")
 
-    def _cmd_takeoff(self, i: int, c: Command) -> int:
+    def _cmd_takeoff(self, i: int, c: VehicleCommand) -> int:
         if c.frame is not None and c.frame not in (
             mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT,
             mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -658,7 +658,7 @@ class Fleet:
     def _cmd_mode(self, i: int, mode: Mode) -> int:
         return ACCEPTED if self.set_mode(i, mode) else FAILED
 
-    def _cmd_set_mode(self, i: int, c: Command) -> int:
+    def _cmd_set_mode(self, i: int, c: VehicleCommand) -> int:
         return self._set_mode_common(i, _as_int(c.param1), c.param2)
 
     def _on_set_mode(self, i: int, msg) -> None:
@@ -759,7 +759,7 @@ class Fleet:
         flying = self.flying()[rows]
         self.landed_state[rows[flying]] = _LANDING
 
-    def _cmd_reposition(self, i: int, c: Command) -> int:
+    def _cmd_reposition(self, i: int, c: VehicleCommand) -> int:
         change_mode = _as_int(c.param2, 0) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
         if self.mode[i] != _MODE_GUIDED and not change_mode:
             return DENIED
@@ -791,7 +791,7 @@ class Fleet:
         self.epoch[i] += 1
         return ACCEPTED
 
-    def _cmd_change_speed(self, i: int, c: Command) -> int:
+    def _cmd_change_speed(self, i: int, c: VehicleCommand) -> int:
         if not c.param2 > 0.0:
             return DENIED
         axis = {0: 0, 1: 0, 2: 1, 3: 2}.get(_as_int(c.param1))
@@ -803,17 +803,17 @@ class Fleet:
         self._apply_cascade_params(i)
         return ACCEPTED
 
-    def _cmd_calibration(self, i: int, c: Command) -> int:
+    def _cmd_calibration(self, i: int, c: VehicleCommand) -> int:
         # ArduPilot: "*preflight*, remember?" The simulated sensors need no calibration.
         return TEMPORARILY_REJECTED if self.armed[i] else ACCEPTED
 
-    def _cmd_set_message_interval(self, i: int, c: Command) -> int:
+    def _cmd_set_message_interval(self, i: int, c: VehicleCommand) -> int:
         return self.telemetry.set_interval(i, _as_int(c.param1), c.param2)
 
-    def _cmd_get_message_interval(self, i: int, c: Command) -> int:
+    def _cmd_get_message_interval(self, i: int, c: VehicleCommand) -> int:
         return self.telemetry.report_interval(i, _as_int(c.param1))
 
-    def _cmd_request_message(self, i: int, c: Command) -> int:
+    def _cmd_request_message(self, i: int, c: VehicleCommand) -> int:
         # ArduPilot acks first and sends the message after it.
         msg_id = int(c.param1) if math.isfinite(c.param1) else -1
         if not self.telemetry.can_send(msg_id):
@@ -821,7 +821,7 @@ class Fleet:
         self._after_ack.append(lambda: self.telemetry.send_now(i, msg_id))
         return ACCEPTED
 
-    def _cmd_request_capabilities(self, i: int, c: Command) -> int:
+    def _cmd_request_capabilities(self, i: int, c: VehicleCommand) -> int:
         msg_id = mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION
         self._after_ack.append(lambda: self.telemetry.send_now(i, msg_id))
         return ACCEPTED

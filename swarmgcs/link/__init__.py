@@ -25,8 +25,8 @@ from .commands import (
 )
 from .gcs import (
     EventKind,
-    Fleet,
     FleetError,
+    FleetOperations,
     FleetResult,
     GroundStation,
     LinkConfig,
@@ -45,8 +45,8 @@ __all__ = [
     "ConnectionURL",
     "CopterMode",
     "EventKind",
-    "Fleet",
     "FleetError",
+    "FleetOperations",
     "FleetResult",
     "FlightMode",
     "GroundStation",

@@ -71,8 +71,8 @@ from .urls import ConnectionURL, Scheme, parse_urls
 
 __all__ = [
     "EventKind",
-    "Fleet",
     "FleetError",
+    "FleetOperations",
     "FleetResult",
     "GroundStation",
     "LinkConfig",
@@ -237,7 +237,7 @@ class FleetResult(Mapping[int, Any]):
         return self
 
 
-class Fleet:
+class FleetOperations:
     """Run one command on all (or selected) vehicles concurrently.
 
     Each method returns a FleetResult; with ``check=True`` (the default) it raises
@@ -382,7 +382,7 @@ class GroundStation:
         self.handler_errors = 0
         self.stream_method: dict[int, str] = {}
         """How each vehicle's streams were set up: "interval", "data_stream" or "failed"."""
-        self.fleet = Fleet(self)
+        self.fleet = FleetOperations(self)
         self._listeners: list[Callable[[LinkEvent], None]] = []
         self._taps: list[Callable[[bytes], None]] = []
         self._param_types: dict[tuple[int, str], int] = {}
