@@ -664,15 +664,14 @@ class Runner:
         """The vehicles' warnings and errors (STATUSTEXT, WARNING or worse) since the last
         call, grouped by text: to the terminal and the event log (the TUI reads them itself)."""
         fresh = self.gcs.statustext_after(self._texts_seen)
-        self._texts_seen = 0
-        """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
-        ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
+        self._texts_seen = self.gcs.statustext_total
         by_text: dict[str, list[int]] = {}
         for _t, sysid, severity, text in fresh:
             if severity <= REASON_SEVERITY and sysid in self._ids_set:
                 by_text.setdefault(str(text), []).append(int(sysid))
         for text, ids in by_text.items():
-            self.emit("statustext", f"vehicles {compact_ids(ids)}: {text}", sysids=ids)
+            noun = "vehicle" if len(set(ids)) == 1 else "vehicles"
+            self.emit("statustext", f"{noun} {compact_ids(ids)}: {text}", sysids=ids)
 
     def _progress(self) -> None:
         wall = self.clock.wall()

@@ -88,3 +88,44 @@ def test_sleep_and_wait_are_in_mission_seconds():
     slept, waited, done = run_virtual(body())
     assert slept == pytest.approx(0.5)
     assert waited == pytest.approx(0.05, abs=1e-3) and not done
+
+
+def test_the_runner_relays_each_vehicle_warning_once_grouped_by_text():
+    """STATUSTEXT (WARNING or worse) of the mission's vehicles goes to the terminal and the
+    event log once, grouped; INFO and other vehicles' texts are not relayed."""
+    import io
+    from pathlib import Path
+
+    from swarmgcs import mission as mission_mod
+    from swarmgcs.link.gcs import GroundStation
+    from swarmgcs.runner import Runner
+
+    m = mission_mod.load(Path(__file__).resolve().parents[1] / "missions/square_triangle.toml")
+
+    async def body() -> tuple[list[tuple[str, dict]], str]:
+        gcs = GroundStation(origin=m.sitl.home)
+        for s in (1, 2, 3):
+            gcs.table.add(s)
+
+        def said(t: float, sysid: int, severity: int, text: str) -> None:
+            gcs.statustext.append((t, sysid, severity, text))
+            gcs.statustext_total += 1
+
+        said(0.0, 1, 4, "GCS Failsafe Cleared")  # before the runner: relayed too
+        out = io.StringIO()
+        events: list[tuple[str, dict]] = []
+        runner = Runner(m, gcs, [1, 2], out=out, on_event=lambda k, f: events.append((k, f)))
+        said(0.1, 2, 4, "GCS Failsafe Cleared")
+        said(0.2, 1, 6, "Arming motors")  # INFO: not relayed
+        said(0.3, 3, 2, "Crash: Disarming")  # not one of the mission's vehicles
+        runner.relay_statustext()
+        runner.relay_statustext()  # nothing new: nothing said
+        said(0.4, 2, 2, "EKF variance")
+        runner.relay_statustext()
+        return events, out.getvalue()
+
+    events, said_text = run_virtual(body())
+    texts = [f["text"] for k, f in events if k == "statustext"]
+    assert texts == ["vehicles 1-2: GCS Failsafe Cleared", "vehicle 2: EKF variance"]
+    assert said_text.count("GCS Failsafe Cleared") == 1
+    assert "Arming motors" not in said_text and "Crash" not in said_text

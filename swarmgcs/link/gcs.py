@@ -985,14 +985,15 @@ class GroundStation:
                 clock=self.clock,
             )
         except CommandError as exc:
-            exc.reason = await self._reason(sysid, sent)
+            # a refusal that has a reason: wait a moment for its words (UNSUPPORTED has none)
+            exc.reason = await self._reason(sysid, sent, wait=exc.result in _RETRYABLE)
             raise
 
-    async def _reason(self, sysid: int, since: float) -> str:
+    async def _reason(self, sysid: int, since: float, *, wait: bool = True) -> str:
         """The vehicle's own words for a refusal: its STATUSTEXT since the command went out
         (ArduPilot sends it just before the ACK; a lossy link may reorder them)."""
         texts = self.texts_since(sysid, since)
-        if not texts and self.config.reason_grace > 0:
+        if not texts and wait and self.config.reason_grace > 0:
             await self.wait_until(
                 lambda: bool(self.texts_since(sysid, since)), self.config.reason_grace, 0.02
             )
