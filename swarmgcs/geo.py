@@ -27,6 +27,7 @@ from pyproj import Transformer
 __all__ = [
     "MissionFrame",
     "enu_to_geodetic",
+    "enu_to_ned",
     "geodetic_to_enu",
     "ned_to_enu",
     "topocentric_transformer",
@@ -73,6 +74,11 @@ def ned_to_enu(v_ned: ArrayLike) -> NDArray[np.float64]:
     """(..., 3) north, east, down -> (..., 3) east, north, up (same unit)."""
     v = _f64(v_ned)
     return np.stack([v[..., 1], v[..., 0], -v[..., 2]], axis=-1)
+
+
+def enu_to_ned(v_enu: ArrayLike) -> NDArray[np.float64]:
+    """(..., 3) east, north, up -> (..., 3) north, east, down: the same swap, its own inverse."""
+    return ned_to_enu(v_enu)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmgcs.clock import MissionClock, every
-from swarmgcs.geo import MissionFrame
+from swarmgcs.geo import MissionFrame, enu_to_ned
 from swarmgcs.ids import grouped_lines
 
 from .codec import Codec, MAVLinkMessage
@@ -1302,6 +1302,7 @@ class GroundStation:
             by_codec.setdefault(id(peer.conn.codec), []).append(k)
         for idx in by_codec.values():
             ii = np.asarray(idx, dtype=np.intp)
+            ned = enu_to_ned(vel[sel[ii]])
             codec = peers[idx[0]].conn.codec
             frames = codec.encode_setpoints(
                 [seqs[k] for k in idx],
@@ -1313,9 +1314,9 @@ class GroundStation:
                 np.asarray(lat_e7)[sel[ii]],
                 np.asarray(lon_e7)[sel[ii]],
                 np.asarray(alt, dtype=np.float64)[sel[ii]],
-                vel[sel[ii], 1],  # north
-                vel[sel[ii], 0],  # east
-                -vel[sel[ii], 2],  # down
+                ned[:, 0],
+                ned[:, 1],
+                ned[:, 2],
             )
             for k, fr in zip(idx, frames, strict=True):
                 p = peers[k]
