@@ -458,26 +458,20 @@ class GroundStation:
 
     async def add_connection(self, url: str | ConnectionURL, network: int = 0) -> list[Connection]:
         """Open one more connection (or several, for a port range) while running."""
-        if not 0 <= network < MAX_NETWORKS:
-            raise ValueError(f"network {network} is outside 0-{MAX_NETWORKS - 1}")
         urls = parse_urls(url) if isinstance(url, str) else [url]
         out = []
         for u in urls:
             conn = open_connection(u, self._codec_of(network), self._on_messages)
-            conn.network = network
-            conn.taps = self._taps
-            await conn.open()
-            self.connections.append(conn)
-            if conn.needs_runner:
-                self._spawn(conn.run())
-            out.append(conn)
+            out.append(await self.attach(conn, network))
             for peer in conn.peers.values():  # udpout, tcp, serial: say hello now
                 self._send_heartbeat(peer)
         return out
 
     async def attach(self, conn: Connection, network: int = 0) -> Connection:
-        """Add a connection made elsewhere (an in-memory link in the fast lane): built with
-        ``codec_of(network)`` and ``sink``, opened here."""
+        """Add a connection (one ``add_connection`` made, or an in-memory link of the fast
+        lane built with ``codec_of(network)`` and ``sink``): opened and run here."""
+        if not 0 <= network < MAX_NETWORKS:
+            raise ValueError(f"network {network} is outside 0-{MAX_NETWORKS - 1}")
         conn.network = network
         conn.taps = self._taps
         await conn.open()
