@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from inprocess import InProcessSitl, flying
+from papers_mission import assert_papers_mission_passed
 from virtualtime import run_virtual
 
 from swarmgcs import mission as mission_mod
@@ -42,17 +43,7 @@ def paper_mission():
 def test_the_papers_mission_flies_in_virtual_time(paper_mission):
     summary, said, _sim = paper_mission
     assert summary["result"] == "ok", said[-3000:]
-    assert summary["vehicles"] == 20 and summary["landed"] == 20
-    assert summary["min_separation_m"] >= 2.0
-    stages = {s["name"]: s for s in summary["stages"]}
-    assert [s["kind"] for s in summary["stages"]] == ["takeoff", "formation", "formation", "land"]
-    assert all(s["completed"] for s in summary["stages"])
-    for name in ("square", "triangle"):
-        assert stages[name]["final_rms_m"] < 0.5
-        assert stages[name]["max_overshoot_m"] < 0.5
-        assert stages[name]["settle_s"] is not None
-    assert stages["square"]["settle_s"] < 30.0
-    assert stages["triangle"]["settle_s"] < 10.0
+    assert_papers_mission_passed(summary)
     assert summary["overruns"] == 0  # virtual time: every tick on its deadline
 
 

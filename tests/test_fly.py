@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from papers_mission import assert_papers_mission_passed
 from pymavlink import mavutil
 
 from swarmgcs.flightlog import read_events, read_record
@@ -48,18 +49,7 @@ def test_the_papers_scenario_flies_and_lands(paper_flight):
     out, flight = paper_flight
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     summary = json.loads((flight / "summary.json").read_text())
-    assert summary["result"] == "ok"
-    assert summary["vehicles"] == 20 and summary["landed"] == 20
-    assert summary["min_separation_m"] >= 2.0
-    stages = {s["name"]: s for s in summary["stages"]}
-    assert [s["kind"] for s in summary["stages"]] == ["takeoff", "formation", "formation", "land"]
-    assert all(s["completed"] for s in summary["stages"])
-    for name in ("square", "triangle"):
-        assert stages[name]["final_rms_m"] < 0.5
-        assert stages[name]["max_overshoot_m"] < 0.5
-        assert stages[name]["settle_s"] is not None
-    assert stages["square"]["settle_s"] < 30.0
-    assert stages["triangle"]["settle_s"] < 10.0
+    assert_papers_mission_passed(summary)
     assert "link budget" in out.stdout
 
 
