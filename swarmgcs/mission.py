@@ -129,9 +129,9 @@ class Safety:
     end: str = field(default="land", metadata={"choices": ("land", "rtl")})
     """How an aborted or interrupted mission brings the vehicles down."""
     gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
-    """What an ArduPilot vehicle does if the ground station falls silent in flight: before
-    arming, FS_GCS_ENABLE is set to 5 (land where it is: safest for a swarm) or 1 (RTL);
-    ``keep`` leaves the vehicle's own setting."""
+    """What a vehicle does if the ground station falls silent in flight: before arming,
+    each family's GCS failsafe is set (ArduPilot FS_GCS_ENABLE 5 or 1, PX4 NAV_DLL_ACT 3
+    or 2); ``keep`` leaves the vehicle's own setting."""
 
 
 @dataclass(frozen=True)

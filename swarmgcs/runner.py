@@ -32,9 +32,10 @@ import numpy as np
 from swarmgcs import assignment, control, formations
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
+from swarmgcs.link.autopilots import AutopilotFamily
 from swarmgcs.link.commands import CommandError
 from swarmgcs.link.gcs import REASON_SEVERITY, FleetError, GroundStation, error_reason
-from swarmgcs.link.modes import Autopilot, ModeIntent
+from swarmgcs.link.modes import ModeIntent
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
 HOLD_BEFORE_LAND_S = 1.0
@@ -45,10 +46,6 @@ DESCENT_POLL_S = 0.5
 """s (mission): how often a descending swarm is checked for touchdown and disarm."""
 REPORT_PERIOD_S = 1.0
 """s (wall): vehicles' messages and arming refusals are printed grouped at most this often."""
-GCS_SYSID_PARAMS = ("MAV_GCS_SYSID", "SYSID_MYGCS")
-"""ArduPilot's parameter naming the ground station its failsafe listens to (4.7, older)."""
-GCS_FAILSAFE_VALUES = {"land": 5, "rtl": 1}
-"""FS_GCS_ENABLE for each [safety] gcs_failsafe: 5 LAND (always), 1 RTL."""
 
 
 class Command(enum.Enum):
@@ -427,18 +424,19 @@ class Runner:
         res = arming.result()
         if res.failed:
             self.emit(
-                "arm_failed", "arming failed: " + grouped_lines(res.reasons()),
+                "arm_failed",
+                "arming failed: " + grouped_lines(res.reasons()),
                 reasons=res.reasons(),
             )
             raise FleetError(res)
 
-    async def _check_gcs_sysid(self, ids: list[int]) -> None:
-        """ArduPilot's GCS failsafe counts only heartbeats from MAV_GCS_SYSID (SYSID_MYGCS
-        before 4.7): say so when a vehicle's is not this ground station's system id."""
+    async def _check_gcs_sysid(self, ids: list[int], names: tuple[str, ...]) -> None:
+        """A GCS failsafe that counts only heartbeats from one system id (ArduPilot's
+        MAV_GCS_SYSID, SYSID_MYGCS before 4.7): say so when a vehicle's is not ours."""
         ours = self.gcs.config.system_id
         res = await self.gcs.fleet.run(
             "read the GCS system id",
-            lambda s: self.gcs.get_param_any(s, GCS_SYSID_PARAMS),
+            lambda s: self.gcs.get_param_any(s, names),
             ids,
             check=False,
         )
@@ -456,31 +454,42 @@ class Runner:
         if res.failed:
             self.emit(
                 "warning",
-                f"could not read {' / '.join(GCS_SYSID_PARAMS)}: "
-                + grouped_lines(res.reasons()),
+                f"could not read {' / '.join(names)}: " + grouped_lines(res.reasons()),
                 sysids=res.failed,
             )
 
     async def _set_gcs_failsafe(self, ids: list[int]) -> None:
-        """FS_GCS_ENABLE on the ArduPilot vehicles, so a killed ground station lands them."""
-        value = GCS_FAILSAFE_VALUES.get(self.mission.safety.gcs_failsafe)
-        ardupilot = [s for s in ids if self.gcs.autopilot(s) is Autopilot.ARDUPILOT]
-        if value is None or not ardupilot:
-            return
-        await self._check_gcs_sysid(ardupilot)
-        res = await self.gcs.fleet.set_param("FS_GCS_ENABLE", value, ardupilot, check=False)
+        """Each family's GCS failsafe (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT) on the
+        vehicles of that family, so a killed ground station lands them (or brings them
+        home). A vehicle that only shares a family's conventions (a generic autopilot) is
+        left as it is."""
         what = self.mission.safety.gcs_failsafe
-        if res.failed:
-            self.emit(
-                "warning",
-                f"could not set the GCS failsafe ({what}) on {res.failed}: "
-                f"{res.errors[res.failed[0]]}",
-                failed=res.failed,
-            )
+        by_family: dict[AutopilotFamily, list[int]] = {}
+        for s in ids:
+            family = self.gcs.family(s)
+            if self.gcs.autopilot(s) is family.autopilot and family.gcs_failsafe_params(what):
+                by_family.setdefault(family, []).append(s)
+        if not by_family:
+            return
+        done: list[int] = []
+        for family, members in by_family.items():
+            if family.gcs_sysid_params:
+                await self._check_gcs_sysid(members, family.gcs_sysid_params)
+            ok = set(members)
+            for name, value in family.gcs_failsafe_params(what).items():
+                res = await self.gcs.fleet.set_param(name, value, members, check=False)
+                if res.failed:
+                    self.emit(
+                        "warning",
+                        f"could not set the GCS failsafe ({what}) on {res.failed}: "
+                        f"{res.errors[res.failed[0]]}",
+                        failed=res.failed,
+                    )
+                ok -= set(res.failed)
+            done.extend(sorted(ok))
         self.emit(
             "failsafe",
-            f"GCS failsafe: {len(res.succeeded)} vehicles {what} if this "
-            "ground station falls silent",
+            f"GCS failsafe: {len(done)} vehicles {what} if this ground station falls silent",
         )
 
     async def _formation(self, index: int, stage: FormationStage) -> StageResult:

@@ -31,6 +31,7 @@ from swarmgcs.link import (
     Px4Mode,
     UnknownVehicleError,
 )
+from swarmgcs.link.autopilots import PX4
 
 pytestmark = pytest.mark.slow  # fake vehicles over real UDP, in real time
 
@@ -299,7 +300,7 @@ async def _px4() -> None:
         t0 = time.monotonic()
         res = await gcs.fleet.set_mode(ModeIntent.GUIDED)  # OFFBOARD after a setpoint preroll
         assert set(res.returned.values()) == {Px4Mode.OFFBOARD}
-        assert time.monotonic() - t0 >= gcs.config.offboard_preroll
+        assert time.monotonic() - t0 >= PX4.guided_preroll_s
         v = fleet.vehicles[0]
         n0 = len(v.setpoints)
         await asyncio.sleep(1.0)

@@ -41,6 +41,7 @@ from swarmgcs.clock import MissionClock, every
 from swarmgcs.geo import MissionFrame, enu_to_ned
 from swarmgcs.ids import grouped_lines
 
+from .autopilots import ARDUPILOT, FAMILIES, AutopilotFamily, TakeoffError, family_of
 from .codec import Codec, MAVLinkMessage
 from .commands import (
     CommandError,
@@ -54,17 +55,7 @@ from .commands import (
     encode_param_value,
     run_command,
 )
-from .modes import (
-    Autopilot,
-    CopterMode,
-    FlightMode,
-    ModeIntent,
-    Px4Mode,
-    decode_mode,
-    family_of,
-    mode_command_params,
-    resolve_mode,
-)
+from .modes import Autopilot, FlightMode, ModeIntent, decode_mode
 from .state import VehicleState, VehicleTable
 from .transports import Connection, Peer, open_connection
 from .urls import ConnectionURL, Scheme, parse_urls
@@ -141,13 +132,6 @@ class LinkConfig:
     """Ask each new (or regained) vehicle for ``stream_rates``."""
     stream_rates: dict[str, float] = field(default_factory=_default_streams)
     """Message name -> rate (Hz) to ask for; GLOBAL_POSITION_INT at 1/T or faster."""
-    ardupilot_keepalive: float = 1.0
-    """Longest gap between setpoints to an ArduPilot vehicle: the last one is resent as a
-    hold when the caller is silent this long (GUIDED stops a velocity target at 3 s)."""
-    px4_keepalive: float = 0.2
-    """The same for PX4, whose OFFBOARD needs a stream above 2 Hz."""
-    offboard_preroll: float = 1.0
-    """Stream setpoints this long before asking PX4 for OFFBOARD."""
     heard_us: float = 1.0
     """Before arming, a vehicle must have been sent our heartbeats this long after we first
     heard it: ArduPilot refuses to arm in its GCS failsafe until it hears its ground station."""
@@ -777,7 +761,8 @@ class GroundStation:
                 t._packets_lost[r] = st.lost
 
     def _keepalive_step(self) -> float:
-        return 0.25 * min(self.config.px4_keepalive, self.config.ardupilot_keepalive)
+        families = (ARDUPILOT, *FAMILIES.values())
+        return 0.25 * min(f.setpoint_keepalive_s for f in families)
 
     async def _keepalive_loop(self) -> None:
         await self._periodic(self._keepalive_step(), self._keepalive_tick)
@@ -790,11 +775,11 @@ class GroundStation:
         active = t._sp_active[:n]
         if not active.any():
             return
-        limit = np.where(
-            t._autopilot[:n] == Autopilot.PX4,
-            self.config.px4_keepalive,
-            self.config.ardupilot_keepalive,
-        )
+        # each family's longest setpoint gap (autopilot.setpoint_keepalive_s)
+        autopilot = t._autopilot[:n]
+        limit = np.full(n, ARDUPILOT.setpoint_keepalive_s)
+        for ap, family in FAMILIES.items():
+            limit[autopilot == ap] = family.setpoint_keepalive_s
         # resend so that no gap exceeds the limit (the check runs every step)
         due = np.flatnonzero(active & (now - t._sp_time[:n] >= limit - self._keepalive_step()))
         if due.size:
@@ -997,28 +982,34 @@ class GroundStation:
     def autopilot(self, sysid: int) -> Autopilot:
         return Autopilot.from_heartbeat(int(self.table._autopilot[self.table.row_of(sysid)]))
 
+    def family(self, sysid: int) -> AutopilotFamily:
+        """The vehicle's autopilot family: its modes and wire conventions."""
+        return family_of(self.table._autopilot[self.table.row_of(sysid)])
+
     async def set_mode(self, sysid: int, mode: FlightMode | ModeIntent | str) -> FlightMode:
         """Switch flight mode (MAV_CMD_DO_SET_MODE); returns the family's mode used.
 
-        PX4 OFFBOARD first streams a hold setpoint for ``offboard_preroll`` seconds.
-        Leaving for a non-guided mode stops this vehicle's setpoint keep-alive."""
-        target = resolve_mode(self.autopilot(sysid), mode)
-        if target is Px4Mode.OFFBOARD:
-            await self._offboard_preroll(sysid)
-        elif target is not CopterMode.GUIDED:
+        A family with a guided pre-roll (PX4 OFFBOARD) first gets a hold setpoint streamed
+        for that long. Leaving for a non-guided mode stops this vehicle's setpoint keep-alive."""
+        family = self.family(sysid)
+        target = family.resolve(mode)
+        if not family.is_guided(target):
             self.stop_setpoints([sysid])
-        await self.command_long(sysid, mav.MAV_CMD_DO_SET_MODE, *mode_command_params(target))
-        return target
+        elif family.guided_preroll_s > 0:
+            await self._guided_preroll(sysid, family)
+        await self.command_long(sysid, mav.MAV_CMD_DO_SET_MODE, *family.mode_command_params(target))
+        return target  # type: ignore[return-value]
 
-    async def _offboard_preroll(self, sysid: int) -> None:
+    async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
         t = self.table
         r = t.row_of(sysid)
         if t._sp_active[r] and self._clock() - t._sp_time[r] < 0.5:
             return
         if math.isnan(t._lat[r]):
-            raise LinkError(f"vehicle {sysid}: no position yet to hold while entering OFFBOARD")
+            mode = family.intents[ModeIntent.GUIDED].label
+            raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
         self.hold_position([sysid])
-        await self.clock.sleep(self.config.offboard_preroll)
+        await self.clock.sleep(family.guided_preroll_s)
 
     async def arm(self, sysid: int) -> MAVLinkMessage:
         """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""
@@ -1067,20 +1058,16 @@ class GroundStation:
         )
 
     async def takeoff(self, sysid: int, altitude: float) -> MAVLinkMessage:
-        """Take off to ``altitude`` metres above home (MAV_CMD_NAV_TAKEOFF).
-
-        ArduPilot takes param7 relative to home; PX4 takes it above mean sea level, so
-        for PX4 the home altitude is added (it needs a position first)."""
+        """Take off to ``altitude`` metres above home (MAV_CMD_NAV_TAKEOFF), in the
+        family's terms (ArduPilot: param7 above home; PX4: above mean sea level, so it
+        needs a position first)."""
         t = self.table
         r = t.row_of(sysid)
-        if family_of(t._autopilot[r]) is Autopilot.PX4:
-            home = t._alt_msl[r] - t._alt_rel[r]
-            if math.isnan(home):
-                raise LinkError(f"vehicle {sysid}: no position yet, PX4 takeoff needs home")
-            return await self.command_long(
-                sysid, mav.MAV_CMD_NAV_TAKEOFF, -1.0, 0, 0, _NAN, _NAN, _NAN, home + altitude
-            )
-        return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, altitude)
+        try:
+            params = self.family(sysid).takeoff_params(altitude, t._alt_msl[r] - t._alt_rel[r])
+        except TakeoffError as exc:
+            raise LinkError(f"vehicle {sysid}: {exc}") from None
+        return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, *params)
 
     async def land(self, sysid: int) -> MAVLinkMessage | FlightMode:
         """Land here (MAV_CMD_NAV_LAND; the LAND mode where the command is unsupported)."""
@@ -1128,7 +1115,7 @@ class GroundStation:
 
     # ---------------------------------------------------------------- parameters
     def _bytewise(self, sysid: int) -> bool:
-        return self.autopilot(sysid) is Autopilot.PX4
+        return self.family(sysid).bytewise_params
 
     async def _param_exchange(self, sysid: int, name: str, make: Callable[[], Any]) -> Any:
         key = ("param", sysid, name)
@@ -1355,4 +1342,3 @@ def _message_id(name: str) -> int:
         return int(getattr(mav, f"MAVLINK_MSG_ID_{name.upper()}"))
     except AttributeError:
         raise ValueError(f"no MAVLink message named {name!r}") from None
-
