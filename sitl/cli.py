@@ -25,6 +25,7 @@ from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
 from sitl.params import AirframeError, load_airframe
 from sitl.paramstore import ParamStore, StateError
+from sitl.paramtable import PARAM_INDEX, PARAMS
 from sitl.server import (
     Link,
     LinkError,
@@ -34,7 +35,7 @@ from sitl.server import (
     VehiclePorts,
     parse_udp_url,
 )
-from sitl.vehicle import PARAM_INDEX, PARAMS, Fleet
+from sitl.vehicle import Fleet
 from sitl.world import World
 
 DEFAULT_HOME = (-35.363262, 149.165237, 584.0)

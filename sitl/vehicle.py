@@ -32,10 +32,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl import paramtable
 from sitl.geodesy import LocalTangentPlane
 from sitl.modes import BOOT_MODE, MODES, Behaviour, LandedState, Mode, RtlPhase, Target
 from sitl.modes import mode_from_number as _mode_from_number
-from sitl.params import Airframe, Gains, Limits
+from sitl.params import Gains, Limits
+from sitl.paramtable import CASCADE_PARAMS, PARAM_LOOKUP, PARAMS
 from sitl.telemetry import Telemetry
 from sitl.world import Motors, World
 
@@ -144,117 +146,10 @@ _YAW_IGNORE = 1 << 10
 _YAW_RATE_IGNORE = 1 << 11
 
 
-def _positive(v: float) -> bool:
-    return v > 0.0
-
-
-def _non_negative(v: float) -> bool:
-    return v >= 0.0
-
-
-def _between(lo: float, hi: float) -> Callable[[float], bool]:
-    return lambda v: lo <= v <= hi
-
-
-def _open_closed(lo: float, hi: float) -> Callable[[float], bool]:
-    return lambda v: lo < v <= hi
-
-
 def _as_int(x: float, default: int = -1) -> int:
     """A command's float parameter as an integer; ``default`` for NaN or infinity (a
     client's garbage must be refused with a MAV_RESULT, never raise)."""
     return int(x) if math.isfinite(x) else default
-
-
-@dataclass(frozen=True)
-class Param:
-    """One parameter: its ArduPilot name, MAVLink type, default and what it means."""
-
-    name: str
-    kind: int
-    """MAV_PARAM_TYPE: REAL32 is a float; the integer types are sent as floats (cast)."""
-    default: Callable[[Airframe], float]
-    doc: str
-    valid: Callable[[float], bool] = _non_negative
-
-
-_I8, _I16, _I32, _F = (
-    mavlink.MAV_PARAM_TYPE_INT8,
-    mavlink.MAV_PARAM_TYPE_INT16,
-    mavlink.MAV_PARAM_TYPE_INT32,
-    mavlink.MAV_PARAM_TYPE_REAL32,
-)
-
-
-def _const(value: float) -> Callable[[Airframe], float]:
-    return lambda _frame: value
-
-
-_P = Param
-# fmt: off
-PARAMS: tuple[Param, ...] = (
-    _P("SYSID_THISMAV", _I16, _const(0.0), "this vehicle's system id (read at boot)",
-       _between(1, 255)),
-    _P("SYSID_MYGCS", _I16, _const(255.0), "system id whose HEARTBEATs feed the GCS failsafe",
-       _between(1, 255)),
-    _P("FS_GCS_ENABLE", _I8, _const(0.0), "GCS failsafe: 0 off, 1/2/3/6 RTL, 4/5 LAND, 7 BRAKE",
-       _between(0, 7)),
-    _P("FS_GCS_TIMEOUT", _F, _const(5.0), "s without a GCS heartbeat before the failsafe",
-       _positive),
-    _P("GUID_TIMEOUT", _F, _const(3.0), "s: a guided velocity target not renewed stops",
-       _positive),
-    _P("DISARM_DELAY", _I8, _const(10.0), "s landed and idle before auto-disarm (0 never)",
-       _between(0, 127)),
-    _P("WPNAV_SPEED", _F, lambda f: 100.0 * f.limits.speed_horizontal_m_s,
-       "cm/s horizontal speed limit", _positive),
-    _P("WPNAV_SPEED_UP", _F, lambda f: 100.0 * f.limits.speed_up_m_s,
-       "cm/s climb speed limit (also the take-off climb rate)", _positive),
-    _P("WPNAV_SPEED_DN", _F, lambda f: 100.0 * f.limits.speed_down_m_s,
-       "cm/s descent speed limit", _positive),
-    _P("LAND_SPEED", _I16, _const(50.0), "cm/s final descent speed", _between(30, 200)),
-    _P("LAND_SPEED_HIGH", _I16, _const(0.0), "cm/s descent above LAND_ALT_LOW (0: WPNAV_SPEED_DN)",
-       _between(0, 2500)),
-    _P("LAND_ALT_LOW", _I16, _const(1000.0), "cm: below this, descend at LAND_SPEED",
-       _between(100, 10000)),
-    _P("RTL_ALT", _I32, _const(1500.0), "cm above home to return at (0: current)",
-       _between(0, 300000)),
-    _P("RTL_LOITER_TIME", _I32, _const(5000.0), "ms to hover above home before landing",
-       _between(0, 60000)),
-    _P("ANGLE_MAX", _I16, lambda f: 100.0 * f.cascade.max_tilt_deg, "cdeg tilt limit",
-       _between(1000, 8000)),
-    _P("CSC_POS_KP", _F, lambda f: f.cascade.position.kp, "1/s^2 horizontal position kp",
-       _between(0, 50)),
-    _P("CSC_POS_KD", _F, lambda f: f.cascade.position.kd, "1/s horizontal position kd",
-       _open_closed(0, 50)),
-    _P("CSC_ALT_KP", _F, lambda f: f.cascade.altitude.kp, "1/s^2 altitude kp", _between(0, 50)),
-    _P("CSC_ALT_KD", _F, lambda f: f.cascade.altitude.kd, "1/s altitude kd",
-       _open_closed(0, 50)),
-    _P("CSC_ATT_KP", _F, lambda f: f.cascade.attitude.kp, "1/s^2 roll/pitch kp",
-       _between(0, 500)),
-    _P("CSC_ATT_KD", _F, lambda f: f.cascade.attitude.kd, "1/s roll/pitch kd",
-       _open_closed(0, 100)),
-    _P("CSC_YAW_KP", _F, lambda f: f.cascade.yaw.kp, "1/s^2 yaw kp", _between(0, 500)),
-    _P("CSC_YAW_KD", _F, lambda f: f.cascade.yaw.kd, "1/s yaw kd", _open_closed(0, 100)),
-    _P("BATT_CAPACITY", _I32, _const(5000.0), "mAh of the battery", _positive),
-    _P("BATT_ARM_VOLT", _F, _const(0.0), "V: pre-arm check, battery at least this (0: off)",
-       _non_negative),
-    _P("SIM_GPS_DISABLE", _I8, _const(0.0), "1: the simulated GPS has no fix", _between(0, 1)),
-)
-# fmt: on
-PARAM_INDEX = {p.name: k for k, p in enumerate(PARAMS)}
-PARAM_ALIASES: dict[str, str] = {
-    "MAV_SYSID": "SYSID_THISMAV",
-    "MAV_GCS_SYSID": "SYSID_MYGCS",
-}
-"""ArduPilot 4.7's names -> the pre-4.7 names above. PARAMS (and so PARAM_REQUEST_LIST)
-keeps the old names; PARAM_REQUEST_READ and PARAM_SET by the new name read and set the
-same value, and the PARAM_VALUE reply carries the name that was asked for."""
-_PARAM_LOOKUP = PARAM_INDEX | {new: PARAM_INDEX[old] for new, old in PARAM_ALIASES.items()}
-_CASCADE_PARAMS = frozenset(
-    {"WPNAV_SPEED", "WPNAV_SPEED_UP", "WPNAV_SPEED_DN", "ANGLE_MAX"}
-    | {p.name for p in PARAMS if p.name.startswith("CSC_")}
-)
-_INT_LIMITS = {_I8: (-128, 127), _I16: (-32768, 32767), _I32: (-(2**31), 2**31 - 1)}
 
 
 @dataclass(frozen=True)
@@ -312,7 +207,6 @@ class Fleet:
         self.tick_s = tick_s
         self.unix_epoch_s = unix_epoch_s
         """s: the UNIX time that simulated time 0 stands for (SYSTEM_TIME)."""
-        self.sysid = np.asarray(sysids, dtype=np.int64)
         self.sysids: list[int] = [int(s) for s in sysids]
 
         # One encoder per vehicle; its file is the vehicle's outbox.
@@ -359,8 +253,7 @@ class Fleet:
         self.battery_current_a = np.full(n, AVIONICS_CURRENT_A)
 
         frame = world.frame
-        self.params = {p.name: np.full(n, float(p.default(frame))) for p in PARAMS}
-        self.params["SYSID_THISMAV"][:] = self.sysid
+        self.params = paramtable.defaults(frame, sysids)
 
         self.counters = {
             name: np.zeros(n, dtype=np.int64)
@@ -989,29 +882,15 @@ class Fleet:
         self.landed_state[rows[self.landed_state[rows] == _TAKEOFF]] = _IN_AIR
 
     # ---- parameters ------------------------------------------------------------------------
-    def _send_param(self, i: int, k: int, name: str | None = None) -> None:
-        """PARAM_VALUE of parameter k, under ``name`` (an alias asked for) or its own."""
-        p = PARAMS[k]
-        self.mav[i].param_value_send(
-            (name or p.name).encode(), float(self.params[p.name][i]), p.kind, len(PARAMS), k
-        )
-
     def _on_param_request_list(self, i: int, msg) -> None:
-        for k in range(len(PARAMS)):
-            self._send_param(i, k)
+        paramtable.send_all(self.mav[i], self.params, i)
 
     def _on_param_request_read(self, i: int, msg) -> None:
-        if msg.param_index >= 0:
-            k, name = msg.param_index, None
-        else:
-            k, name = _PARAM_LOOKUP.get(msg.param_id, -1), msg.param_id
-        if 0 <= k < len(PARAMS):
-            self._send_param(i, k, name)
-        else:
+        if not paramtable.send_requested(self.mav[i], self.params, i, msg):
             self.counters["rx_ignored"][i] += 1
 
     def _on_param_set(self, i: int, msg) -> None:
-        k = _PARAM_LOOKUP.get(msg.param_id)
+        k = PARAM_LOOKUP.get(msg.param_id)
         if k is None:
             self.counters["rx_ignored"][i] += 1
             return  # ArduPilot does not answer a set of a parameter it does not have
@@ -1019,28 +898,25 @@ class Fleet:
         if self.set_param(i, name, float(msg.param_value)) and self.on_param_set is not None:
             self.on_param_set(i, name, float(self.params[name][i]))
         # Answer with the value now in force (unchanged if the new one was refused).
-        self._send_param(i, k, msg.param_id)
+        paramtable.send_value(self.mav[i], self.params, i, k, msg.param_id)
 
     def set_param(self, i: int, name: str, value: float) -> bool:
         """Make ``value`` vehicle i's parameter ``name`` (or a 4.7 alias) as PARAM_SET does:
         integer types rounded, checked against the parameter's range, cascade gains and
         limits applied. False (nothing changes) for an unknown name or a refused value."""
-        k = _PARAM_LOOKUP.get(name)
-        if k is None:
+        k = PARAM_LOOKUP.get(name)
+        value = None if k is None else paramtable.coerce(k, value)
+        if value is None:
             return False
         p = PARAMS[k]
-        if p.kind in _INT_LIMITS and math.isfinite(value):
-            value = float(round(value))
-        if not (math.isfinite(value) and p.valid(value)):
-            return False
         self.params[p.name][i] = value
-        if p.name in _CASCADE_PARAMS:
+        if p.name in CASCADE_PARAMS:
             self._apply_cascade_params(i)
         return True
 
     def _apply_cascade_params(self, i: int) -> None:
         """Vehicle i's cascade gains, tilt and speed limits from its parameters."""
-        v = {name: float(self.params[name][i]) for name in _CASCADE_PARAMS}
+        v = {name: float(self.params[name][i]) for name in CASCADE_PARAMS}
         base = self.world.frame
         cascade = replace(
             base.cascade,

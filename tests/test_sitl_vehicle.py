@@ -20,8 +20,9 @@ from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
 from sitl.modes import MODES, LandedState, Mode
 from sitl.params import load_airframe
+from sitl.paramtable import PARAM_INDEX, PARAMS
 from sitl.server import Link, LinkStats, Server, parse_datagram
-from sitl.vehicle import FS_GCS_CHECK_PERIOD_S, PARAM_INDEX, PARAMS, Fleet
+from sitl.vehicle import FS_GCS_CHECK_PERIOD_S, Fleet
 from sitl.world import Motors, World
 
 pytestmark = pytest.mark.slow  # real-time flights over real sockets
