@@ -38,10 +38,10 @@ from numpy.typing import ArrayLike
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmgcs.clock import MissionClock, every
-from swarmgcs.geo import MissionFrame, enu_to_ned
+from swarmgcs.geo import MissionFrame
 from swarmgcs.ids import grouped_lines
 
-from .autopilots import ARDUPILOT, FAMILIES, AutopilotFamily, TakeoffError, family_of
+from .autopilots import AutopilotFamily, TakeoffError, family_of
 from .codec import Codec, MAVLinkMessage
 from .commands import (
     CommandError,
@@ -56,6 +56,7 @@ from .commands import (
     run_command,
 )
 from .modes import Autopilot, FlightMode, ModeIntent, decode_mode
+from .setpoints import SetpointStreamer
 from .state import VehicleState, VehicleTable
 from .transports import Connection, Peer, open_connection
 from .urls import ConnectionURL, Scheme, parse_urls
@@ -74,8 +75,6 @@ T = TypeVar("T")
 
 MAX_NETWORKS = 1 << 15
 """Networks (system id spaces) a ground station can hold; vehicle id = network * 256 + sysid."""
-TYPE_MASK_POS_VEL = 0x0DC0
-"""SET_POSITION_TARGET type_mask: position + velocity; acceleration, yaw, yaw rate ignored."""
 FORCE_DISARM_MAGIC = 21196.0
 _UINT16_MAX = 0xFFFF
 _ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
@@ -375,6 +374,8 @@ class GroundStation:
         self.clock: MissionClock = clock
         """Mission time: every period and timeout of the link is measured on it."""
         self._clock: Callable[[], float] = clock.now
+        self.setpoints = SetpointStreamer(self.table, self.routes, self._clock)
+        """Outbound setpoints and their keep-alive."""
         self._observe: Callable[[float], None] | None = getattr(clock, "observe", None)
         """A clock that follows a simulator is told the simulated time of each position."""
         self._t0 = 0.0
@@ -397,6 +398,7 @@ class GroundStation:
     # ================================================================ lifecycle
     async def __aenter__(self) -> GroundStation:
         self._t0 = self._clock()
+        self.setpoints.boot_time = self._t0
         self._closing = False
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
@@ -760,37 +762,8 @@ class GroundStation:
                 t._packets_received[r] = st.received
                 t._packets_lost[r] = st.lost
 
-    def _keepalive_step(self) -> float:
-        families = (ARDUPILOT, *FAMILIES.values())
-        return 0.25 * min(f.setpoint_keepalive_s for f in families)
-
     async def _keepalive_loop(self) -> None:
-        await self._periodic(self._keepalive_step(), self._keepalive_tick)
-
-    def _keepalive_tick(self, now: float) -> None:
-        t = self.table
-        n = len(t)
-        if not n:
-            return
-        active = t._sp_active[:n]
-        if not active.any():
-            return
-        # each family's longest setpoint gap (autopilot.setpoint_keepalive_s)
-        autopilot = t._autopilot[:n]
-        limit = np.full(n, ARDUPILOT.setpoint_keepalive_s)
-        for ap, family in FAMILIES.items():
-            limit[autopilot == ap] = family.setpoint_keepalive_s
-        # resend so that no gap exceeds the limit (the check runs every step)
-        due = np.flatnonzero(active & (now - t._sp_time[:n] >= limit - self._keepalive_step()))
-        if due.size:
-            self._send_rows(
-                due,
-                t._sp_lat_e7[due],
-                t._sp_lon_e7[due],
-                t._sp_alt[due],
-                np.zeros((due.size, 3)),
-                now,
-            )
+        await self._periodic(self.setpoints.keepalive_step(), self.setpoints.keepalive_tick)
 
     # ---------------------------------------------------------------- stream requests
     def _schedule_stream_request(self, sysid: int) -> None:
@@ -1001,11 +974,9 @@ class GroundStation:
         return target  # type: ignore[return-value]
 
     async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
-        t = self.table
-        r = t.row_of(sysid)
-        if t._sp_active[r] and self._clock() - t._sp_time[r] < 0.5:
+        if self.setpoints.streaming(sysid, within=0.5):
             return
-        if math.isnan(t._lat[r]):
+        if math.isnan(self.table._lat[self.table.row_of(sysid)]):
             mode = family.intents[ModeIntent.GUIDED].label
             raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
         self.hold_position([sysid])
@@ -1203,111 +1174,22 @@ class GroundStation:
         alt_rel: ArrayLike,
         vel_enu: ArrayLike | None = None,
     ) -> int:
-        """One SET_POSITION_TARGET_GLOBAL_INT per vehicle (MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-        type_mask 0x0DC0): position (deg, deg, m above home) and velocity (n, 3) ENU m/s.
-
-        Returns the number sent. Raises UnknownVehicleError for a system id never heard and
-        ValueError for a non-finite setpoint (naming the vehicles). The last setpoint is
-        kept; the keep-alive resends it as a hold when the caller falls silent."""
-        ids = np.atleast_1d(np.asarray(sysids, dtype=np.int64))
-        n = ids.size
-        t = self.table
-        try:
-            rows = np.fromiter((t.rows[s] for s in ids.tolist()), dtype=np.intp, count=n)
-        except KeyError as exc:
-            raise UnknownVehicleError(int(exc.args[0])) from None
-        lat_a = np.broadcast_to(np.asarray(lat, dtype=np.float64), (n,))
-        lon_a = np.broadcast_to(np.asarray(lon, dtype=np.float64), (n,))
-        alt_a = np.broadcast_to(np.asarray(alt_rel, dtype=np.float64), (n,))
-        vel = np.zeros((n, 3)) if vel_enu is None else np.asarray(vel_enu, dtype=np.float64)
-        vel = np.broadcast_to(vel, (n, 3))
-        finite = np.isfinite(lat_a) & np.isfinite(lon_a) & np.isfinite(alt_a)
-        finite &= np.isfinite(vel).all(axis=1)
-        if not finite.all():
-            bad = ids[~finite].tolist()
-            raise ValueError(f"non-finite setpoint for vehicles {bad[:10]}")
-        lat_e7 = np.rint(lat_a * 1e7).astype(np.int32)
-        lon_e7 = np.rint(lon_a * 1e7).astype(np.int32)
-        return self._send_rows(rows, lat_e7, lon_e7, alt_a, vel, self._clock())
+        """One SET_POSITION_TARGET_GLOBAL_INT per vehicle; see ``SetpointStreamer.send``."""
+        return self.setpoints.send(sysids, lat, lon, alt_rel, vel_enu)
 
     def send_setpoints_enu(
         self, sysids: ArrayLike, pos_enu: ArrayLike, vel_enu: ArrayLike | None = None
     ) -> int:
         """The same with positions (n, 3) in the mission frame (x east, y north, z above home)."""
-        frame = self.table.frame
-        if frame is None:
-            raise LinkError("no mission origin yet: cannot turn ENU setpoints into lat/lon")
-        lat, lon, alt = frame.from_local(np.asarray(pos_enu, dtype=np.float64).reshape(-1, 3))
-        return self.send_setpoints(sysids, lat, lon, alt, vel_enu)
+        return self.setpoints.send_enu(sysids, pos_enu, vel_enu)
 
     def hold_position(self, sysids: Iterable[int]) -> int:
         """Stream a setpoint at each vehicle's present position with zero velocity."""
-        ids = [int(s) for s in sysids]
-        rows = self.table.rows_of(ids)
-        t = self.table
-        return self.send_setpoints(ids, t._lat[rows], t._lon[rows], t._alt_rel[rows], None)
+        return self.setpoints.hold(sysids)
 
     def stop_setpoints(self, sysids: Iterable[int] | None = None) -> None:
         """Stop the keep-alive for these vehicles (all by default)."""
-        t = self.table
-        if sysids is None:
-            t._sp_active[: len(t)] = False
-            return
-        for s in sysids:
-            r = t.rows.get(int(s))
-            if r is not None:
-                t._sp_active[r] = False
-
-    def _send_rows(self, rows, lat_e7, lon_e7, alt, vel_enu, now: float) -> int:
-        """Encode and send one setpoint per row (the codec lays out all frames at once)."""
-        t = self.table
-        rows = np.asarray(rows, dtype=np.intp)
-        routes = self.routes
-        peers = []
-        seqs = []
-        keep = []
-        for k, vid in enumerate(t._sysid[rows].tolist()):
-            peer = routes.get(vid)
-            if peer is None:
-                continue
-            peers.append(peer)
-            seqs.append(peer.seq)
-            peer.seq = (peer.seq + 1) & 0xFF
-            keep.append(k)
-        vel = np.asarray(vel_enu, dtype=np.float64)
-        sel = np.asarray(keep, dtype=np.intp)
-        r = rows[sel]
-        boot_ms = int((now - self._t0) * 1000) & 0xFFFFFFFF
-        by_codec: dict[int, list[int]] = {}
-        for k, peer in enumerate(peers):
-            by_codec.setdefault(id(peer.conn.codec), []).append(k)
-        for idx in by_codec.values():
-            ii = np.asarray(idx, dtype=np.intp)
-            ned = enu_to_ned(vel[sel[ii]])
-            codec = peers[idx[0]].conn.codec
-            frames = codec.encode_setpoints(
-                [seqs[k] for k in idx],
-                t._system_id[r[ii]],
-                t._compid[r[ii]],
-                boot_ms,
-                mav.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-                TYPE_MASK_POS_VEL,
-                np.asarray(lat_e7)[sel[ii]],
-                np.asarray(lon_e7)[sel[ii]],
-                np.asarray(alt, dtype=np.float64)[sel[ii]],
-                ned[:, 0],
-                ned[:, 1],
-                ned[:, 2],
-            )
-            for k, fr in zip(idx, frames, strict=True):
-                p = peers[k]
-                p.conn.write(fr, p.addr)
-        t._sp_lat_e7[rows] = lat_e7
-        t._sp_lon_e7[rows] = lon_e7
-        t._sp_alt[rows] = alt
-        t._sp_time[rows] = now
-        t._sp_active[rows] = True
-        return len(peers)
+        self.setpoints.stop(sysids)
 
     # ================================================================ info
     def link_stats(self) -> dict[str, int]:

@@ -72,12 +72,6 @@ _COLUMNS: dict[str, tuple[type | str, tuple[int, ...], object]] = {
     "packets_lost": (np.int64, (), 0),
     "counts_": (np.int64, (len(TRACKED_MESSAGES),), 0),
     "rates_": (np.float64, (len(TRACKED_MESSAGES),), 0.0),
-    # the last setpoint sent, for the keep-alive
-    "sp_lat_e7": (np.int32, (), 0),
-    "sp_lon_e7": (np.int32, (), 0),
-    "sp_alt": (np.float64, (), np.nan),
-    "sp_time": (np.float64, (), -np.inf),
-    "sp_active": (np.bool_, (), False),
 }
 
 
