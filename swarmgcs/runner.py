@@ -33,8 +33,9 @@ from swarmgcs import assignment, control, formations
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
-from swarmgcs.link.commands import CommandError
-from swarmgcs.link.gcs import REASON_SEVERITY, FleetError, GroundStation, error_reason
+from swarmgcs.link.commands import REASON_SEVERITY, CommandError
+from swarmgcs.link.fleet import FleetError, error_reason
+from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.modes import ModeIntent
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 

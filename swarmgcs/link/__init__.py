@@ -23,15 +23,9 @@ from .commands import (
     ParamError,
     UnknownVehicleError,
 )
-from .gcs import (
-    EventKind,
-    FleetError,
-    FleetOperations,
-    FleetResult,
-    GroundStation,
-    LinkConfig,
-    LinkEvent,
-)
+from .config import LinkConfig
+from .fleet import FleetError, FleetOperations, FleetResult
+from .gcs import EventKind, GroundStation, LinkEvent
 from .modes import Autopilot, CopterMode, FlightMode, ModeIntent, Px4Mode, decode_mode, resolve_mode
 from .state import TRACKED_MESSAGES, VehicleState, VehicleTable
 from .urls import ConnectionURL, Scheme, URLError, parse_url, parse_urls

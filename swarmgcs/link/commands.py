@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 from swarmgcs.clock import MissionClock
 
 __all__ = [
+    "REASON_SEVERITY",
     "CommandError",
     "CommandTimeout",
     "Expectations",
@@ -34,6 +35,9 @@ __all__ = [
     "encode_param_value",
     "run_command",
 ]
+
+REASON_SEVERITY = mav.MAV_SEVERITY_WARNING
+"""STATUSTEXT at this severity or worse (lower) explains a refusal ("Arm: GCS failsafe on")."""
 
 
 class MavResult(IntEnum):

@@ -28,8 +28,8 @@ import asyncio
 import dataclasses
 import math
 from collections import deque
-from collections.abc import Awaitable, Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Awaitable, Callable, Iterable, Sequence
+from dataclasses import dataclass
 from enum import Enum
 from typing import Any, TypeVar
 
@@ -39,50 +39,28 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmgcs.clock import MissionClock, every
 from swarmgcs.geo import MissionFrame
-from swarmgcs.ids import grouped_lines
 
-from .autopilots import AutopilotFamily, TakeoffError, family_of
+from .autopilots import AutopilotFamily
 from .codec import Codec, MAVLinkMessage
-from .commands import (
-    CommandError,
-    CommandTimeout,
-    Expectations,
-    LinkError,
-    MavResult,
-    ParamError,
-    UnknownVehicleError,
-    decode_param_value,
-    encode_param_value,
-    run_command,
-)
+from .commander import Commander
+from .commands import REASON_SEVERITY, CommandError, CommandTimeout, LinkError, UnknownVehicleError
+from .config import LinkConfig
+from .fleet import FleetOperations
 from .modes import Autopilot, FlightMode, ModeIntent, decode_mode
 from .setpoints import SetpointStreamer
 from .state import VehicleState, VehicleTable
 from .transports import Connection, Peer, open_connection
 from .urls import ConnectionURL, Scheme, parse_urls
 
-__all__ = [
-    "EventKind",
-    "FleetError",
-    "FleetOperations",
-    "FleetResult",
-    "GroundStation",
-    "LinkConfig",
-    "LinkEvent",
-]
+__all__ = ["EventKind", "GroundStation", "LinkEvent"]
 
 T = TypeVar("T")
 
 MAX_NETWORKS = 1 << 15
 """Networks (system id spaces) a ground station can hold; vehicle id = network * 256 + sysid."""
-FORCE_DISARM_MAGIC = 21196.0
 _UINT16_MAX = 0xFFFF
 _ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
 _PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
-REASON_SEVERITY = mav.MAV_SEVERITY_WARNING
-"""STATUSTEXT at this severity or worse (lower) explains a refusal ("Arm: GCS failsafe on")."""
-_RETRYABLE = frozenset({MavResult.FAILED, MavResult.DENIED, MavResult.TEMPORARILY_REJECTED})
-"""Arming refusals that may clear by themselves (GCS failsafe, EKF settling, pre-arm)."""
 _NAN = math.nan
 
 _DATA_STREAM_OF = {
@@ -94,56 +72,6 @@ _DATA_STREAM_OF = {
     "ATTITUDE": mav.MAV_DATA_STREAM_EXTRA1,
 }
 """The REQUEST_DATA_STREAM group that carries each message (ArduPilot's grouping)."""
-
-
-def _default_streams() -> dict[str, float]:
-    return {
-        "GLOBAL_POSITION_INT": 10.0,
-        "SYS_STATUS": 1.0,
-        "GPS_RAW_INT": 1.0,
-        "EXTENDED_SYS_STATE": 1.0,
-    }
-
-
-@dataclass
-class LinkConfig:
-    """Settings of the link layer (times in seconds of mission time: the same at any
-    speed-up, which belongs to the ground station's clock)."""
-
-    system_id: int = 255
-    """Our MAVLink system id; ArduPilot's GCS failsafe listens to MAV_GCS_SYSID (SYSID_MYGCS
-    before 4.7), 255 by default."""
-    component_id: int = mav.MAV_COMP_ID_MISSIONPLANNER
-    """Our component id (190)."""
-    heartbeat_period: float = 1.0
-    """GCS HEARTBEAT period."""
-    lost_timeout: float = 5.0
-    """A vehicle silent this long is marked lost; its next message takes it back."""
-    housekeeping_period: float = 0.1
-    """How often lost detection runs."""
-    rate_period: float = 1.0
-    """How often per-message rates and packet loss are refreshed."""
-    command_timeout: float = 1.0
-    """Wait for each attempt's COMMAND_ACK (or PARAM_VALUE)."""
-    command_retries: int = 3
-    """Resends after the first attempt before CommandTimeout."""
-    request_streams: bool = True
-    """Ask each new (or regained) vehicle for ``stream_rates``."""
-    stream_rates: dict[str, float] = field(default_factory=_default_streams)
-    """Message name -> rate (Hz) to ask for; GLOBAL_POSITION_INT at 1/T or faster."""
-    heard_us: float = 1.0
-    """Before arming, a vehicle must have been sent our heartbeats this long after we first
-    heard it: ArduPilot refuses to arm in its GCS failsafe until it hears its ground station."""
-    arm_timeout: float = 20.0
-    """How long arming waits for the pre-arm checks and retries a refusal that may clear."""
-    arm_retry_period: float = 1.0
-    """Pause between arming attempts after a refusal."""
-    reason_grace: float = 0.3
-    """After a refusal, wait this long for the vehicle's STATUSTEXT when none came before."""
-    signing_key: bytes | None = None
-    """MAVLink 2 signing key (32 bytes); None sends unsigned."""
-    auto_origin: bool = True
-    """Without a mission origin, take the first vehicle's home as the origin."""
 
 
 class EventKind(Enum):
@@ -164,147 +92,6 @@ class LinkEvent:
     sysid: int
     time: float
     detail: str = ""
-
-
-class FleetError(LinkError):
-    """Some vehicles of a fleet operation failed; ``result`` has every vehicle's outcome."""
-
-    def __init__(self, result: FleetResult) -> None:
-        self.result = result
-        super().__init__(
-            f"{result.operation}: {len(result.errors)} of {len(result)} vehicles failed: "
-            + grouped_lines(result.reasons())
-        )
-
-
-@dataclass
-class FleetResult(Mapping[int, Any]):
-    """Each vehicle's outcome of a fleet operation: its return value or its exception."""
-
-    operation: str
-    returned: dict[int, Any]
-    """System id -> the value its operation returned."""
-    errors: dict[int, BaseException]
-    """System id -> the exception its operation raised."""
-
-    def __getitem__(self, sysid: int) -> Any:
-        if sysid in self.errors:
-            return self.errors[sysid]
-        return self.returned[sysid]
-
-    def __iter__(self):
-        return iter(sorted({*self.returned, *self.errors}))
-
-    def __len__(self) -> int:
-        return len(self.returned) + len(self.errors)
-
-    @property
-    def ok(self) -> bool:
-        return not self.errors
-
-    @property
-    def succeeded(self) -> list[int]:
-        return sorted(self.returned)
-
-    @property
-    def failed(self) -> list[int]:
-        return sorted(self.errors)
-
-    def reasons(self) -> dict[int, str]:
-        """System id -> why it failed, without the "vehicle N:" prefix (for grouping)."""
-        return {s: error_reason(e) for s, e in self.errors.items()}
-
-    def raise_on_failure(self) -> FleetResult:
-        if self.errors:
-            raise FleetError(self)
-        return self
-
-
-class FleetOperations:
-    """Run one command on all (or selected) vehicles concurrently.
-
-    Each method returns a FleetResult; with ``check=True`` (the default) it raises
-    FleetError after every vehicle has finished if any failed, so a partial failure is
-    never silent. ``sysids=None`` means every vehicle in the table.
-    """
-
-    def __init__(self, gcs: GroundStation) -> None:
-        self._gcs = gcs
-
-    async def run(
-        self,
-        operation: str,
-        op: Callable[[int], Awaitable[T]],
-        sysids: Iterable[int] | None = None,
-        *,
-        check: bool = True,
-        limit: int | None = None,
-    ) -> FleetResult:
-        ids = self._gcs.sysids() if sysids is None else [int(s) for s in sysids]
-        values: dict[int, Any] = {}
-        errors: dict[int, BaseException] = {}
-        sem = asyncio.Semaphore(limit) if limit else None
-
-        async def one(sysid: int) -> None:
-            try:
-                if sem is None:
-                    values[sysid] = await op(sysid)
-                else:
-                    async with sem:
-                        values[sysid] = await op(sysid)
-            except Exception as exc:  # collected, reported below: never lost
-                errors[sysid] = exc
-
-        async with asyncio.TaskGroup() as tg:
-            for s in ids:
-                tg.create_task(one(s))
-        result = FleetResult(operation, values, errors)
-        return result.raise_on_failure() if check else result
-
-    async def set_mode(self, mode: FlightMode | ModeIntent | str, sysids=None, **kw) -> FleetResult:
-        return await self.run(
-            f"set mode {mode}", lambda s: self._gcs.set_mode(s, mode), sysids, **kw
-        )
-
-    async def arm(self, sysids=None, **kw) -> FleetResult:
-        return await self.run("arm", self._gcs.arm, sysids, **kw)
-
-    async def arm_when_ready(self, sysids=None, *, on_refused=None, **kw) -> FleetResult:
-        return await self.run(
-            "arm", lambda s: self._gcs.arm_when_ready(s, on_refused=on_refused), sysids, **kw
-        )
-
-    async def disarm(self, sysids=None, *, force: bool = False, **kw) -> FleetResult:
-        return await self.run("disarm", lambda s: self._gcs.disarm(s, force=force), sysids, **kw)
-
-    async def takeoff(self, altitude: float, sysids=None, **kw) -> FleetResult:
-        return await self.run(
-            f"take off to {altitude:g} m", lambda s: self._gcs.takeoff(s, altitude), sysids, **kw
-        )
-
-    async def land(self, sysids=None, **kw) -> FleetResult:
-        return await self.run("land", self._gcs.land, sysids, **kw)
-
-    async def rtl(self, sysids=None, **kw) -> FleetResult:
-        return await self.run("return to launch", self._gcs.rtl, sysids, **kw)
-
-    async def set_param(self, name: str, value: float, sysids=None, **kw) -> FleetResult:
-        return await self.run(
-            f"set {name}", lambda s: self._gcs.set_param(s, name, value), sysids, **kw
-        )
-
-    async def get_param(self, name: str, sysids=None, **kw) -> FleetResult:
-        return await self.run(f"get {name}", lambda s: self._gcs.get_param(s, name), sysids, **kw)
-
-    async def set_message_interval(
-        self, message: str | int, rate_hz: float | None, sysids=None, **kw
-    ) -> FleetResult:
-        return await self.run(
-            f"set {message} interval",
-            lambda s: self._gcs.set_message_interval(s, message, rate_hz),
-            sysids,
-            **kw,
-        )
 
 
 Handler = Callable[[MAVLinkMessage, int, float], None]
@@ -348,7 +135,6 @@ class GroundStation:
         self.connections: list[Connection] = []
         self.routes: dict[int, Peer] = {}
         """System id -> the peer (connection and address) it was last heard from."""
-        self.expectations = Expectations()
         self.events: deque[LinkEvent] = deque(maxlen=10_000)
         self.statustext: deque[tuple[float, int, int, str]] = deque(maxlen=1000)
         """(time, sysid, severity, text) of the latest STATUSTEXT messages."""
@@ -365,10 +151,8 @@ class GroundStation:
         self.handler_errors = 0
         self.stream_method: dict[int, str] = {}
         """How each vehicle's streams were set up: "interval", "data_stream" or "failed"."""
-        self.fleet = FleetOperations(self)
         self._listeners: list[Callable[[LinkEvent], None]] = []
         self._taps: list[Callable[[bytes], None]] = []
-        self._param_types: dict[tuple[int, str], int] = {}
         if not isinstance(clock, MissionClock):
             clock = MissionClock(1.0, wall=clock)
         self.clock: MissionClock = clock
@@ -376,6 +160,19 @@ class GroundStation:
         self._clock: Callable[[], float] = clock.now
         self.setpoints = SetpointStreamer(self.table, self.routes, self._clock)
         """Outbound setpoints and their keep-alive."""
+        self.commander = Commander(
+            self.table,
+            self.routes,
+            cfg,
+            clock,
+            self.setpoints,
+            texts_since=self.texts_since,
+            heard_us=self.heard_us,
+        )
+        """Commands and parameters, one vehicle at a time."""
+        self.expectations = self.commander.expectations
+        self.fleet = FleetOperations(self.commander)
+        """The same commands on many vehicles at once."""
         self._observe: Callable[[float], None] | None = getattr(clock, "observe", None)
         """A clock that follows a simulator is told the simulated time of each position."""
         self._t0 = 0.0
@@ -659,12 +456,11 @@ class GroundStation:
 
     def _on_command_ack(self, m: MAVLinkMessage, row: int, now: float) -> None:
         if m.target_system in (0, self.config.system_id):
-            self.expectations.fulfil(("ack", int(self.table._sysid[row]), m.command), m)
+            self.commander.on_command_ack(int(self.table._sysid[row]), m)
 
     def _on_param_value(self, m: MAVLinkMessage, row: int, now: float) -> None:
         sysid = int(self.table._sysid[row])
-        self._param_types[(sysid, m.param_id)] = m.param_type
-        self.expectations.fulfil(("param", sysid, m.param_id), m)
+        self.commander.on_param_value(sysid, m)
 
     def _on_statustext(self, m: MAVLinkMessage, row: int, now: float) -> None:
         sysid = int(self.table._sysid[row])
@@ -897,273 +693,59 @@ class GroundStation:
         return ids
 
     # ================================================================ commands
-    async def command_long(
-        self,
-        sysid: int,
-        command: int,
-        p1: float = 0.0,
-        p2: float = 0.0,
-        p3: float = 0.0,
-        p4: float = 0.0,
-        p5: float = 0.0,
-        p6: float = 0.0,
-        p7: float = 0.0,
-        *,
-        timeout: float | None = None,
-        retries: int | None = None,
-    ) -> MAVLinkMessage:
-        """COMMAND_LONG with acknowledgement; returns the ACCEPTED COMMAND_ACK.
-
-        Raises CommandError (carrying MAV_RESULT), CommandTimeout, UnknownVehicleError."""
-        self._route(sysid)
-        compid = int(self.table._compid[self.table.row_of(sysid)])
-
-        def send(attempt: int) -> None:
-            self._route(sysid).send(
-                mav.MAVLink_command_long_message(
-                    sysid & 0xFF, compid, command, min(attempt, 255), p1, p2, p3, p4, p5, p6, p7
-                )
-            )
-
-        sent = self._clock()
-        try:
-            return await run_command(
-                self.expectations,
-                send,
-                sysid,
-                command,
-                timeout=self.config.command_timeout if timeout is None else timeout,
-                retries=self.config.command_retries if retries is None else retries,
-                clock=self.clock,
-            )
-        except CommandError as exc:
-            # a refusal that has a reason: wait a moment for its words (UNSUPPORTED has none)
-            exc.reason = await self._reason(sysid, sent, wait=exc.result in _RETRYABLE)
-            raise
-
-    async def _reason(self, sysid: int, since: float, *, wait: bool = True) -> str:
-        """The vehicle's own words for a refusal: its STATUSTEXT since the command went out
-        (ArduPilot sends it just before the ACK; a lossy link may reorder them)."""
-        texts = self.texts_since(sysid, since)
-        if not texts and wait and self.config.reason_grace > 0:
-            await self.wait_until(
-                lambda: bool(self.texts_since(sysid, since)), self.config.reason_grace, 0.02
-            )
-            texts = self.texts_since(sysid, since)
-        return "; ".join(texts)
+    # The Commander's per-vehicle commands, here for callers holding the ground station.
+    async def command_long(self, sysid: int, command: int, *params: float, **kw: Any):
+        """COMMAND_LONG with acknowledgement; see ``Commander.command_long``."""
+        return await self.commander.command_long(sysid, command, *params, **kw)
 
     def autopilot(self, sysid: int) -> Autopilot:
-        return Autopilot.from_heartbeat(int(self.table._autopilot[self.table.row_of(sysid)]))
+        return self.commander.autopilot(sysid)
 
     def family(self, sysid: int) -> AutopilotFamily:
         """The vehicle's autopilot family: its modes and wire conventions."""
-        return family_of(self.table._autopilot[self.table.row_of(sysid)])
+        return self.commander.family(sysid)
 
     async def set_mode(self, sysid: int, mode: FlightMode | ModeIntent | str) -> FlightMode:
-        """Switch flight mode (MAV_CMD_DO_SET_MODE); returns the family's mode used.
-
-        A family with a guided pre-roll (PX4 OFFBOARD) first gets a hold setpoint streamed
-        for that long. Leaving for a non-guided mode stops this vehicle's setpoint keep-alive."""
-        family = self.family(sysid)
-        target = family.resolve(mode)
-        if not family.is_guided(target):
-            self.stop_setpoints([sysid])
-        elif family.guided_preroll_s > 0:
-            await self._guided_preroll(sysid, family)
-        await self.command_long(sysid, mav.MAV_CMD_DO_SET_MODE, *family.mode_command_params(target))
-        return target  # type: ignore[return-value]
-
-    async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
-        if self.setpoints.streaming(sysid, within=0.5):
-            return
-        if math.isnan(self.table._lat[self.table.row_of(sysid)]):
-            mode = family.intents[ModeIntent.GUIDED].label
-            raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
-        self.hold_position([sysid])
-        await self.clock.sleep(family.guided_preroll_s)
+        return await self.commander.set_mode(sysid, mode)
 
     async def arm(self, sysid: int) -> MAVLinkMessage:
-        """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""
-        return await self.command_long(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        return await self.commander.arm(sysid)
 
-    async def arm_when_ready(
-        self,
-        sysid: int,
-        *,
-        timeout: float | None = None,
-        on_refused: Callable[[int, CommandError], None] | None = None,
-    ) -> MAVLinkMessage:
-        """Arm as a real vehicle allows: wait until it has heard our heartbeats (``heard_us``)
-        and reports its pre-arm checks passing (where it reports them), then arm; a refusal
-        that may clear (a GCS failsafe clears at the vehicle's next check after it hears us,
-        an EKF settles) is retried every ``arm_retry_period`` until ``timeout``
-        (``arm_timeout``). Every refusal goes to ``on_refused`` with the vehicle's reason.
-
-        Raises the last CommandError (its ``reason`` is the vehicle's STATUSTEXT) or
-        CommandTimeout. If the pre-arm checks never pass, one attempt is still made, so the
-        vehicle says why."""
-        cfg = self.config
-        deadline = self._clock() + (cfg.arm_timeout if timeout is None else timeout)
-        rows = self.table.rows
-
-        def ready() -> bool:
-            r = rows.get(sysid)
-            return r is not None and self.heard_us(sysid) and self.table._prearm[r] != 0
-
-        await self.wait_until(ready, max(0.0, deadline - self._clock()))
-        while True:
-            try:
-                return await self.arm(sysid)
-            except CommandError as exc:
-                if on_refused is not None:
-                    on_refused(sysid, exc)
-                late = self._clock() + cfg.arm_retry_period > deadline
-                if exc.result not in _RETRYABLE or late:
-                    raise
-            await self.clock.sleep(cfg.arm_retry_period)
+    async def arm_when_ready(self, sysid: int, **kw: Any) -> MAVLinkMessage:
+        return await self.commander.arm_when_ready(sysid, **kw)
 
     async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage:
-        """Disarm; ``force`` disarms even in flight (ArduPilot and PX4 magic 21196)."""
-        return await self.command_long(
-            sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM_MAGIC if force else 0.0
-        )
+        return await self.commander.disarm(sysid, force=force)
 
     async def takeoff(self, sysid: int, altitude: float) -> MAVLinkMessage:
-        """Take off to ``altitude`` metres above home (MAV_CMD_NAV_TAKEOFF), in the
-        family's terms (ArduPilot: param7 above home; PX4: above mean sea level, so it
-        needs a position first)."""
-        t = self.table
-        r = t.row_of(sysid)
-        try:
-            params = self.family(sysid).takeoff_params(altitude, t._alt_msl[r] - t._alt_rel[r])
-        except TakeoffError as exc:
-            raise LinkError(f"vehicle {sysid}: {exc}") from None
-        return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, *params)
+        return await self.commander.takeoff(sysid, altitude)
 
     async def land(self, sysid: int) -> MAVLinkMessage | FlightMode:
-        """Land here (MAV_CMD_NAV_LAND; the LAND mode where the command is unsupported)."""
-        self.stop_setpoints([sysid])
-        try:
-            return await self.command_long(sysid, mav.MAV_CMD_NAV_LAND, 0, 0, 0, _NAN, 0, 0, 0)
-        except CommandError as exc:
-            if exc.result is not MavResult.UNSUPPORTED:
-                raise
-        return await self.set_mode(sysid, ModeIntent.LAND)
+        return await self.commander.land(sysid)
 
     async def rtl(self, sysid: int) -> MAVLinkMessage | FlightMode:
-        """Return to launch (MAV_CMD_NAV_RETURN_TO_LAUNCH; the RTL mode where unsupported)."""
-        self.stop_setpoints([sysid])
-        try:
-            return await self.command_long(sysid, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
-        except CommandError as exc:
-            if exc.result is not MavResult.UNSUPPORTED:
-                raise
-        return await self.set_mode(sysid, ModeIntent.RTL)
+        return await self.commander.rtl(sysid)
 
     async def set_message_interval(
         self, sysid: int, message: str | int, rate_hz: float | None
     ) -> MAVLinkMessage:
-        """MAV_CMD_SET_MESSAGE_INTERVAL: ``rate_hz`` > 0 streams at that rate, 0 stops the
-        message, None restores the autopilot's default."""
-        msgid = message if isinstance(message, int) else _message_id(message)
-        if rate_hz is None:
-            interval = 0.0
-        elif rate_hz <= 0:
-            interval = -1.0
-        else:
-            interval = 1e6 / rate_hz
-        return await self.command_long(sysid, mav.MAV_CMD_SET_MESSAGE_INTERVAL, msgid, interval)
+        return await self.commander.set_message_interval(sysid, message, rate_hz)
 
     def request_data_stream(self, sysid: int, stream_id: int, rate_hz: float) -> None:
-        """REQUEST_DATA_STREAM (the older way; no acknowledgement exists)."""
-        compid = int(self.table._compid[self.table.row_of(sysid)])
-        rate = max(0, min(0xFFFF, round(rate_hz)))
-        self._route(sysid).send(
-            mav.MAVLink_request_data_stream_message(
-                sysid & 0xFF, compid, stream_id, rate, 1 if rate else 0
-            )
-        )
-
-    # ---------------------------------------------------------------- parameters
-    def _bytewise(self, sysid: int) -> bool:
-        return self.family(sysid).bytewise_params
-
-    async def _param_exchange(self, sysid: int, name: str, make: Callable[[], Any]) -> Any:
-        key = ("param", sysid, name)
-        timeout = self.config.command_timeout
-        attempts = self.config.command_retries + 1
-        async with self.expectations.lock(key):
-            for _ in range(attempts):
-                fut = self.expectations.expect(key)
-                try:
-                    self._route(sysid).send(make())
-                    if await self.clock.wait({fut}, timeout):
-                        return fut.result()
-                finally:
-                    self.expectations.discard(key, fut)
-        raise ParamError(
-            sysid, name, f"no PARAM_VALUE after {attempts} attempt(s) of {timeout:g} s"
-        )
+        self.commander.request_data_stream(sysid, stream_id, rate_hz)
 
     async def get_param(self, sysid: int, name: str) -> float | int:
-        """Read one parameter (PARAM_REQUEST_READ -> PARAM_VALUE)."""
-        compid = int(self.table._compid[self.table.row_of(sysid)])
-        msg = await self._param_exchange(
-            sysid,
-            name,
-            lambda: mav.MAVLink_param_request_read_message(sysid & 0xFF, compid, name.encode(), -1),
-        )
-        return decode_param_value(msg.param_value, msg.param_type, bytewise=self._bytewise(sysid))
+        return await self.commander.get_param(sysid, name)
 
     async def get_param_any(self, sysid: int, names: Sequence[str]) -> tuple[str, float | int]:
-        """Read a parameter that has several spellings (ArduPilot 4.7 renamed SYSID_MYGCS to
-        MAV_GCS_SYSID): all are asked at once, the first answer wins. Returns (name, value);
-        raises ParamError when none answers. An autopilot stays silent for a name it does
-        not have, so asking in turn would cost a whole timeout per missing spelling."""
-        tasks = {asyncio.ensure_future(self.get_param(sysid, n)): n for n in names}
-        try:
-            pending = set(tasks)
-            while pending:
-                done, pending = await asyncio.wait(pending, return_when=asyncio.FIRST_COMPLETED)
-                for task in done:
-                    if task.exception() is None:
-                        return tasks[task], task.result()
-        finally:
-            for task in tasks:
-                task.cancel()
-        raise ParamError(sysid, " / ".join(names), "no answer for any spelling")
+        return await self.commander.get_param_any(sysid, names)
 
     async def set_param(
         self, sysid: int, name: str, value: float, param_type: int | None = None
     ) -> float | int:
-        """Write one parameter and check the vehicle's echo; returns the value it holds.
+        return await self.commander.set_param(sysid, name, value, param_type)
 
-        The type is the one the vehicle reported (read first when unknown). Raises
-        ParamError when no echo comes or the vehicle kept another value."""
-        if param_type is None:
-            param_type = self._param_types.get((sysid, name))
-            if param_type is None:
-                await self.get_param(sysid, name)
-                param_type = self._param_types[(sysid, name)]
-        bytewise = self._bytewise(sysid)
-        wire = encode_param_value(value, param_type, bytewise=bytewise)
-        compid = int(self.table._compid[self.table.row_of(sysid)])
-        msg = await self._param_exchange(
-            sysid,
-            name,
-            lambda: mav.MAVLink_param_set_message(
-                sysid & 0xFF, compid, name.encode(), wire, param_type
-            ),
-        )
-        got = decode_param_value(msg.param_value, msg.param_type, bytewise=bytewise)
-        want = decode_param_value(wire, param_type, bytewise=bytewise)
-        if isinstance(want, int) or isinstance(got, int):
-            same = int(got) == int(want)
-        else:
-            same = math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
-        if not same:
-            raise ParamError(sysid, name, f"vehicle kept {got!r}, not {value!r}")
-        return got
+    # ---------------------------------------------------------------- parameters
 
     # ================================================================ setpoints
     def send_setpoints(
@@ -1210,17 +792,3 @@ class GroundStation:
     def local_addresses(self) -> list[Any]:
         """The bound address of each connection (to learn a udpin port opened as 0)."""
         return [conn.local_address for conn in self.connections]
-
-
-def error_reason(exc: BaseException) -> str:
-    """What went wrong for one vehicle, without its id (so vehicles can be grouped)."""
-    text = str(exc)
-    prefix = f"vehicle {getattr(exc, 'sysid', '')}: "
-    return text.removeprefix(prefix) or type(exc).__name__
-
-
-def _message_id(name: str) -> int:
-    try:
-        return int(getattr(mav, f"MAVLINK_MSG_ID_{name.upper()}"))
-    except AttributeError:
-        raise ValueError(f"no MAVLink message named {name!r}") from None
