@@ -265,10 +265,10 @@ def bench_view(n: int, size: tuple[int, int], seconds: float) -> None:
     for s in range(1, n + 1):
         table.add(s)
     lat, lon, alt = frame.from_local(demo.position)
-    table._lat[:n], table._lon[:n], table._alt_rel[:n] = lat, lon, alt
-    table._armed[:n] = True
-    table._gps_fix[:n] = 3
-    table._battery_remaining[:n] = demo.battery_pct
+    table.store["lat"][:n], table.store["lon"][:n], table.store["alt_rel"][:n] = lat, lon, alt
+    table.store["armed"][:n] = True
+    table.store["gps_fix"][:n] = 3
+    table.store["battery_remaining"][:n] = demo.battery_pct
     rng = np.random.default_rng(0)
     clock = time.monotonic
     gcs = SimpleNamespace(table=table, now=clock, events=[], statustext=[],
@@ -287,7 +287,7 @@ def bench_view(n: int, size: tuple[int, int], seconds: float) -> None:
 
     def timed_snapshot():
         # the vehicles move a little every frame, as telemetry would move them
-        table._lat[:n] += rng.normal(0, 1e-7, n)
+        table.store["lat"][:n] += rng.normal(0, 1e-7, n)
         table.position_version += 1
         t = time.perf_counter()
         s = orig()

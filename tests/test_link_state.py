@@ -18,7 +18,7 @@ def test_rows_grow_and_stay_stable():
     assert t.add(3) == 1  # known vehicle keeps its row
     assert t.sysids.tolist() == [10, 3, 250, 7, 9]
     assert t.rows_of([7, 10]).tolist() == [3, 0]
-    t._lat[4] = 47.0
+    t.store["lat"][4] = 47.0
     for s in range(100, 140):
         t.add(s)  # several doublings
     assert t.lat[4] == 47.0 and len(t.lat) == 45
@@ -33,13 +33,13 @@ def test_positions_enu_vectorised_and_cached():
     lon = 8.545594 + np.linspace(0, 0.02, 50)
     for i in range(50):
         r = t.add(i + 1)
-        t._lat[r], t._lon[r], t._alt_rel[r] = lat[i], lon[i], float(i)
+        t.store["lat"][r], t.store["lon"][r], t.store["alt_rel"][r] = lat[i], lon[i], float(i)
     t.position_version += 1
     xyz = t.positions_enu()
     assert xyz.shape == (50, 3)
     np.testing.assert_allclose(xyz, FRAME.to_local(lat, lon, np.arange(50.0)), atol=1e-9)
     assert t.positions_enu() is xyz  # nothing moved: the same array
-    t._alt_rel[0] = 3.0
+    t.store["alt_rel"][0] = 3.0
     t.position_version += 1
     assert t.positions_enu()[0, 2] == 3.0
     with pytest.raises(ValueError):
@@ -59,13 +59,13 @@ def test_rates_and_packet_loss():
     r = t.add(5)
     k = TRACKED_MESSAGES.index("GLOBAL_POSITION_INT")
     t.update_rates(0.0)
-    t._counts[r, k] = 10
+    t.store["counts"][r, k] = 10
     t.update_rates(1.0)
     assert t.rates[r, k] == 10.0  # first measurement taken as is
-    t._counts[r, k] = 30
+    t.store["counts"][r, k] = 30
     t.update_rates(2.0)
     assert t.rates[r, k] == pytest.approx(15.0)  # smoothed toward 20
-    t._packets_received[r], t._packets_lost[r] = 90, 10
+    t.store["packets_received"][r], t.store["packets_lost"][r] = 90, 10
     assert t.packet_loss[r] == pytest.approx(0.1)
     s = t.state(5)
     assert s.packet_loss == pytest.approx(0.1) and s.rates["GLOBAL_POSITION_INT"] == 15.0
@@ -116,3 +116,58 @@ def test_dispatch_learns_many_vehicles_from_one_batch_without_sockets():
     assert (t.last_heard == 100.0).all() and t.armed.all()
     assert all(m is not None and m.name == "GUIDED" for m in t.mode)
     assert gcs.state(256 + 7).system_id == 7 and gcs.state(256 + 7).network == 1
+
+
+def test_columns_are_declared_once_with_units_and_read_only_views():
+    from swarmgcs.link.state import Column
+
+    cols = {c.name: c for c in VehicleTable.COLUMNS}
+    assert {"lat", "lon", "alt_rel", "velocities_enu", "armed", "mode", "counts"} <= set(cols)
+    assert all(c.__doc__ for c in cols.values())
+    assert isinstance(VehicleTable.lat, Column) and "deg" in VehicleTable.lat.__doc__
+    assert "ENU" in VehicleTable.velocities_enu.__doc__ and cols["velocities_enu"].shape == (3,)
+    t = VehicleTable(FRAME)
+    t.add(1)
+    t.add(2)
+    assert t.lat.shape == (2,) and t.velocities_enu.shape == (2, 3)
+    assert t.counts.shape == (2, len(TRACKED_MESSAGES))
+    with pytest.raises(ValueError):
+        t.lat[0] = 1.0  # readers cannot write the table
+    t.store["lat"][0] = 47.5  # the decoders' full-capacity arrays
+    assert t.lat[0] == 47.5 and t.column("lat")[0] == 47.5
+    with pytest.raises(KeyError, match="no column 'latitude'"):
+        t.column("latitude")
+
+
+def test_each_decoder_stores_its_message_into_the_row():
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    from swarmgcs.link.modes import CopterMode
+    from swarmgcs.link.state import DECODERS
+
+    t = VehicleTable(FRAME)
+    r = t.add(7)
+    msgs = [
+        mav.MAVLink_heartbeat_message(2, 3, 0x81 | 0x80, 4, 4, 3),
+        mav.MAVLink_global_position_int_message(
+            1000, 473977420, 85455940, 518000, 30000, 120, -340, -50, 9000
+        ),
+        mav.MAVLink_gps_raw_int_message(0, 3, 0, 0, 0, 0, 0, 0, 0, 14),
+        mav.MAVLink_sys_status_message(
+            mav.MAV_SYS_STATUS_PREARM_CHECK, 0, 0, 0, 12600, -1, 77, 0, 0, 0, 0, 0, 0
+        ),
+        mav.MAVLink_extended_sys_state_message(0, mav.MAV_LANDED_STATE_IN_AIR),
+    ]
+    version = t.position_version
+    for m in msgs:
+        DECODERS[m.get_msgId()](t, m, r, 12.5)
+    s = t.state(7)
+    assert s.armed and s.mode is CopterMode.GUIDED and t.last_heartbeat[r] == 12.5
+    assert s.lat == pytest.approx(47.397742) and s.lon == pytest.approx(8.545594)
+    assert s.alt_msl == pytest.approx(518.0) and s.alt_rel == pytest.approx(30.0)
+    assert s.velocity_enu == pytest.approx((-3.40, 1.20, 0.50))  # NED cm/s -> ENU m/s
+    assert s.heading == pytest.approx(90.0) and t.position_version == version + 1
+    assert s.gps_fix == 3 and s.satellites == 14
+    assert s.battery_voltage == pytest.approx(12.6) and s.battery_remaining == 77.0
+    assert t.prearm[r] == 0  # present, not healthy: failing
+    assert s.landed_state == mav.MAV_LANDED_STATE_IN_AIR

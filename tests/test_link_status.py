@@ -52,8 +52,8 @@ def test_status_rejects_a_bad_url_in_one_line(capsys):
 def test_format_table_marks_lost_vehicles():
     t = VehicleTable()
     t.add(12)
-    t._lost[0] = True
-    t._last_heard[0] = 1.0
+    t.store["lost"][0] = True
+    t.store["last_heard"][0] = 1.0
     text = format_table(t.states(), now=10.0)
     assert re.search(r"^\s+12 .* LOST$", text, re.M)
     assert text.endswith("1 vehicle found")

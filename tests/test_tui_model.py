@@ -121,15 +121,15 @@ def test_live_source_snapshot_from_a_table_and_a_runner_status():
         table.add(s)
     lat, lon, _ = frame.from_local(np.array([[0.0, 0.0, 0], [10.0, 0.0, 0], [0.0, 1.0, 0]]))
     # write the rows as the link does (scalar stores into the full-capacity arrays)
-    table._lat[:3], table._lon[:3] = lat, lon
-    table._alt_rel[:3] = [10.0, 10.0, 0.0]
+    table.store["lat"][:3], table.store["lon"][:3] = lat, lon
+    table.store["alt_rel"][:3] = [10.0, 10.0, 0.0]
     table.position_version += 1
-    table._armed[:3] = [True, True, False]
-    table._mode[:3] = [CopterMode.GUIDED, CopterMode.GUIDED, CopterMode.LAND]
-    table._battery_remaining[:3] = [80.0, 15.0, 70.0]
-    table._last_heard[:3] = [99.9, 99.9, 99.9]
-    table._lost[2] = True
-    table._gps_fix[:3] = 3
+    table.store["armed"][:3] = [True, True, False]
+    table.store["mode"][:3] = [CopterMode.GUIDED, CopterMode.GUIDED, CopterMode.LAND]
+    table.store["battery_remaining"][:3] = [80.0, 15.0, 70.0]
+    table.store["last_heard"][:3] = [99.9, 99.9, 99.9]
+    table.store["lost"][2] = True
+    table.store["gps_fix"][:3] = 3
     gcs = _gcs(table)
     stages = (FormationStage("formation", tolerance=0.7, name="sq"), LandStage("land"))
     mission = SimpleNamespace(name="m", stages=stages, law=SimpleNamespace(T=0.1),
@@ -148,7 +148,7 @@ def test_live_source_snapshot_from_a_table_and_a_runner_status():
     assert snap.heard_s[0] == pytest.approx(0.1) and snap.ready == 2 and snap.lost_count == 1
     assert snap.on_ground.tolist() == [False, False, True]
     assert snap.armed_or_flying_ids() == [1, 2]
-    table._alt_rel[0] = 11.0  # the snapshot is a copy, not a view
+    table.store["alt_rel"][0] = 11.0  # the snapshot is a copy, not a view
     assert snap.alt[0] == 10.0
     # outside a formation stage there is no goal to show
     status.stage_index, status.stage = 1, "land"

@@ -112,7 +112,7 @@ class Commander:
 
         Raises CommandError (carrying MAV_RESULT), CommandTimeout, UnknownVehicleError."""
         self._route(sysid)
-        compid = int(self.table._compid[self.table.row_of(sysid)])
+        compid = int(self.table.compid[self.table.row_of(sysid)])
 
         def send(attempt: int) -> None:
             self._route(sysid).send(
@@ -149,11 +149,11 @@ class Commander:
         return "; ".join(texts)
 
     def autopilot(self, sysid: int) -> Autopilot:
-        return Autopilot.from_heartbeat(int(self.table._autopilot[self.table.row_of(sysid)]))
+        return Autopilot.from_heartbeat(int(self.table.autopilot[self.table.row_of(sysid)]))
 
     def family(self, sysid: int) -> AutopilotFamily:
         """The vehicle's autopilot family: its modes and wire conventions."""
-        return family_of(self.table._autopilot[self.table.row_of(sysid)])
+        return family_of(self.table.autopilot[self.table.row_of(sysid)])
 
     async def set_mode(self, sysid: int, mode: FlightMode | ModeIntent | str) -> FlightMode:
         """Switch flight mode (MAV_CMD_DO_SET_MODE); returns the family's mode used.
@@ -172,7 +172,7 @@ class Commander:
     async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
         if self.setpoints.streaming(sysid, within=0.5):
             return
-        if math.isnan(self.table._lat[self.table.row_of(sysid)]):
+        if math.isnan(self.table.lat[self.table.row_of(sysid)]):
             mode = family.intents[ModeIntent.GUIDED].label
             raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
         self.setpoints.hold([sysid])
@@ -204,7 +204,7 @@ class Commander:
 
         def ready() -> bool:
             r = rows.get(sysid)
-            return r is not None and self._heard_us(sysid) and self.table._prearm[r] != 0
+            return r is not None and self._heard_us(sysid) and self.table.prearm[r] != 0
 
         await self.clock.wait_until(ready, max(0.0, deadline - self.clock.now()))
         while True:
@@ -231,7 +231,7 @@ class Commander:
         t = self.table
         r = t.row_of(sysid)
         try:
-            params = self.family(sysid).takeoff_params(altitude, t._alt_msl[r] - t._alt_rel[r])
+            params = self.family(sysid).takeoff_params(altitude, t.alt_msl[r] - t.alt_rel[r])
         except TakeoffError as exc:
             raise LinkError(f"vehicle {sysid}: {exc}") from None
         return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, *params)
@@ -272,7 +272,7 @@ class Commander:
 
     def request_data_stream(self, sysid: int, stream_id: int, rate_hz: float) -> None:
         """REQUEST_DATA_STREAM (the older way; no acknowledgement exists)."""
-        compid = int(self.table._compid[self.table.row_of(sysid)])
+        compid = int(self.table.compid[self.table.row_of(sysid)])
         rate = max(0, min(0xFFFF, round(rate_hz)))
         self._route(sysid).send(
             mav.MAVLink_request_data_stream_message(
@@ -302,7 +302,7 @@ class Commander:
 
     async def get_param(self, sysid: int, name: str) -> float | int:
         """Read one parameter (PARAM_REQUEST_READ -> PARAM_VALUE)."""
-        compid = int(self.table._compid[self.table.row_of(sysid)])
+        compid = int(self.table.compid[self.table.row_of(sysid)])
         msg = await self._param_exchange(
             sysid,
             name,
@@ -342,7 +342,7 @@ class Commander:
                 param_type = self._param_types[(sysid, name)]
         bytewise = self._bytewise(sysid)
         wire = encode_param_value(value, param_type, bytewise=bytewise)
-        compid = int(self.table._compid[self.table.row_of(sysid)])
+        compid = int(self.table.compid[self.table.row_of(sysid)])
         msg = await self._param_exchange(
             sysid,
             name,

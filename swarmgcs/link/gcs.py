@@ -31,6 +31,7 @@ from collections import deque
 from collections.abc import Awaitable, Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import Enum
+from functools import partial
 from typing import Any, TypeVar
 
 import numpy as np
@@ -46,9 +47,9 @@ from .commander import Commander
 from .commands import REASON_SEVERITY, CommandError, CommandTimeout, LinkError, UnknownVehicleError
 from .config import LinkConfig
 from .fleet import FleetOperations
-from .modes import Autopilot, FlightMode, ModeIntent, decode_mode
+from .modes import Autopilot, FlightMode, ModeIntent
 from .setpoints import SetpointStreamer
-from .state import VehicleState, VehicleTable
+from .state import DECODERS, VehicleState, VehicleTable, decode_global_position_int
 from .transports import Connection, Peer, open_connection
 from .urls import ConnectionURL, Scheme, parse_urls
 
@@ -181,11 +182,8 @@ class GroundStation:
         self._stream_tasks: dict[int, asyncio.Task[Any]] = {}
         self._closing = False
         self.dispatch: dict[int, Handler] = {
-            mav.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            **{msgid: partial(decode, self.table) for msgid, decode in DECODERS.items()},
             mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._on_global_position_int,
-            mav.MAVLINK_MSG_ID_GPS_RAW_INT: self._on_gps_raw_int,
-            mav.MAVLINK_MSG_ID_SYS_STATUS: self._on_sys_status,
-            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_sys_state,
             mav.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
             mav.MAVLINK_MSG_ID_PARAM_VALUE: self._on_param_value,
             mav.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
@@ -311,8 +309,8 @@ class GroundStation:
         rows = t.rows
         dispatch = self.dispatch
         colmap = t.msg_column
-        counts = t._counts
-        last_heard = t._last_heard
+        counts = t.store["counts"]
+        last_heard = t.store["last_heard"]
         base = peer.conn.network << 8
         for m in msgs:
             h = m._header
@@ -324,15 +322,15 @@ class GroundStation:
                     self.ignored_messages += 1
                     continue
                 row = self._learn(m, peer, now, sysid)
-                counts = t._counts  # the table may have grown: take the new arrays
-                last_heard = t._last_heard
-            elif h.srcComponent != t._compid[row]:
+                counts = t.store["counts"]  # the table may have grown: take the new arrays
+                last_heard = t.store["last_heard"]
+            elif h.srcComponent != t.store["compid"][row]:
                 self.ignored_messages += 1
                 continue
             if self.routes.get(sysid) is not peer:
                 self._reroute(sysid, peer, now)
             last_heard[row] = now
-            if t._lost[row]:
+            if t.store["lost"][row]:
                 self._regain(row, sysid, now)
             k = colmap.get(msgid)
             if k is not None:
@@ -355,10 +353,10 @@ class GroundStation:
     def _learn(self, hb: MAVLinkMessage, peer: Peer, now: float, sysid: int) -> int:
         t = self.table
         row = t.add(sysid)
-        t._system_id[row] = hb._header.srcSystem
-        t._network[row] = peer.conn.network
-        t._compid[row] = hb._header.srcComponent
-        t._first_heard[row] = now
+        t.store["system_id"][row] = hb._header.srcSystem
+        t.store["network"][row] = peer.conn.network
+        t.store["compid"][row] = hb._header.srcComponent
+        t.store["first_heard"][row] = now
         self.routes[sysid] = peer
         self._emit(EventKind.FOUND, sysid, now, str(peer.conn.url))
         self._schedule_stream_request(sysid)
@@ -400,70 +398,31 @@ class GroundStation:
         )
 
     def _regain(self, row: int, sysid: int, now: float) -> None:
-        self.table._lost[row] = False
+        self.table.store["lost"][row] = False
         self._emit(EventKind.REGAINED, sysid, now)
         self._schedule_stream_request(sysid)  # it may have rebooted and forgotten them
 
     # ---------------------------------------------------------------- handlers
-    def _on_heartbeat(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        t = self.table
-        t._last_heartbeat[row] = now
-        t._autopilot[row] = m.autopilot
-        t._mav_type[row] = m.type
-        t._base_mode[row] = m.base_mode
-        t._system_status[row] = m.system_status
-        t._armed[row] = bool(m.base_mode & _ARMED)
-        if m.custom_mode != t._custom_mode[row] or t._mode[row] is None:
-            t._custom_mode[row] = m.custom_mode
-            t._mode[row] = decode_mode(m.autopilot, m.custom_mode, m.base_mode)
-
     def _on_global_position_int(self, m: MAVLinkMessage, row: int, now: float) -> None:
         t = self.table
-        t._lat[row] = m.lat * 1e-7
-        t._lon[row] = m.lon * 1e-7
-        t._alt_msl[row] = m.alt * 1e-3
-        t._alt_rel[row] = m.relative_alt * 1e-3
-        v = t._vel_enu
-        v[row, 0] = m.vy * 0.01  # NED cm/s -> ENU m/s
-        v[row, 1] = m.vx * 0.01
-        v[row, 2] = m.vz * -0.01
-        t._heading[row] = m.hdg * 0.01 if m.hdg != _UINT16_MAX else _NAN
-        t._last_position[row] = now
-        t.position_version += 1
+        decode_global_position_int(t, m, row, now)
         if self._observe is not None:
             self._observe(m.time_boot_ms * 1e-3)
         if t.frame is None and self.config.auto_origin:
             home = (m.alt - m.relative_alt) * 1e-3
             self.set_origin(m.lat * 1e-7, m.lon * 1e-7, home)
-            self._emit(EventKind.ORIGIN, int(t._sysid[row]), now, str(t.frame))
-
-    def _on_gps_raw_int(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        t = self.table
-        t._gps_fix[row] = m.fix_type
-        t._satellites[row] = m.satellites_visible if m.satellites_visible != 255 else -1
-
-    def _on_sys_status(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        t = self.table
-        t._battery_voltage[row] = (
-            m.voltage_battery * 1e-3 if m.voltage_battery != _UINT16_MAX else _NAN
-        )
-        t._battery_remaining[row] = m.battery_remaining if m.battery_remaining >= 0 else _NAN
-        if m.onboard_control_sensors_present & _PREARM:
-            t._prearm[row] = 1 if m.onboard_control_sensors_health & _PREARM else 0
-
-    def _on_extended_sys_state(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        self.table._landed_state[row] = m.landed_state
+            self._emit(EventKind.ORIGIN, int(t.sysids[row]), now, str(t.frame))
 
     def _on_command_ack(self, m: MAVLinkMessage, row: int, now: float) -> None:
         if m.target_system in (0, self.config.system_id):
-            self.commander.on_command_ack(int(self.table._sysid[row]), m)
+            self.commander.on_command_ack(int(self.table.store["sysids"][row]), m)
 
     def _on_param_value(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        sysid = int(self.table._sysid[row])
+        sysid = int(self.table.store["sysids"][row])
         self.commander.on_param_value(sysid, m)
 
     def _on_statustext(self, m: MAVLinkMessage, row: int, now: float) -> None:
-        sysid = int(self.table._sysid[row])
+        sysid = int(self.table.store["sysids"][row])
         self.statustext.append((now, sysid, m.severity, m.text))
         self.statustext_total += 1
         texts = self._texts_of.get(sysid)
@@ -521,7 +480,7 @@ class GroundStation:
         r = self.table.rows.get(sysid)
         if peer is None or r is None:
             return False
-        return peer.heartbeat_sent - self.table._first_heard[r] >= self.config.heard_us
+        return peer.heartbeat_sent - self.table.store["first_heard"][r] >= self.config.heard_us
 
     async def _housekeeping_loop(self) -> None:
         last_rates = [self._clock()]
@@ -539,24 +498,26 @@ class GroundStation:
         n = len(t)
         if not n:
             return
-        lost = t._lost[:n]
+        lost = t.store["lost"][:n]
         with np.errstate(invalid="ignore"):
-            newly = np.flatnonzero(~lost & (now - t._last_heard[:n] > self.config.lost_timeout))
+            newly = np.flatnonzero(
+                ~lost & (now - t.store["last_heard"][:n] > self.config.lost_timeout)
+            )
         for r in newly.tolist():
             lost[r] = True
-            self._emit(EventKind.LOST, int(t._sysid[r]), now)
+            self._emit(EventKind.LOST, int(t.store["sysids"][r]), now)
 
     def _refresh_rates(self, now: float) -> None:
         t = self.table
         t.update_rates(now)
         for r in range(len(t)):
-            codec = self.codecs.get(int(t._network[r]))
+            codec = self.codecs.get(int(t.store["network"][r]))
             if codec is None:
                 continue
-            st = codec.sources.get((int(t._system_id[r]) << 8) | int(t._compid[r]))
+            st = codec.sources.get((int(t.store["system_id"][r]) << 8) | int(t.store["compid"][r]))
             if st is not None:
-                t._packets_received[r] = st.received
-                t._packets_lost[r] = st.lost
+                t.store["packets_received"][r] = st.received
+                t.store["packets_lost"][r] = st.lost
 
     async def _keepalive_loop(self) -> None:
         await self._periodic(self.setpoints.keepalive_step(), self.setpoints.keepalive_tick)
@@ -592,7 +553,7 @@ class GroundStation:
             methods.add("data_stream")
         row = self.table.rows.get(sysid)
         if row is not None:
-            self.table._streams_requested[row] = True
+            self.table.store["streams_requested"][row] = True
         how = "+".join(sorted(methods)) or "failed"
         self.stream_method[sysid] = how
         kind = EventKind.STREAMS if methods else EventKind.STREAMS_FAILED
@@ -646,7 +607,8 @@ class GroundStation:
             ids = [
                 s
                 for s, r in t.rows.items()
-                if not t._lost[r] and (not need_position or not math.isnan(t._lat[r]))
+                if not t.store["lost"][r]
+                and (not need_position or not math.isnan(t.store["lat"][r]))
             ]
             return sorted(ids)
 
@@ -682,9 +644,9 @@ class GroundStation:
         def streams_and_fix() -> bool:
             for s in ids:
                 r = t.rows[s]
-                if self.config.request_streams and not t._streams_requested[r]:
+                if self.config.request_streams and not t.store["streams_requested"][r]:
                     return False
-                if t._gps_fix[r] < min_fix:
+                if t.store["gps_fix"][r] < min_fix:
                     return False
             return True
 

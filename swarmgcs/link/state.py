@@ -1,20 +1,27 @@
-"""The vehicle state table: one row per vehicle, every column a numpy array.
+"""The vehicle state table: one row per vehicle, every column a numpy array, and the
+decoders that fill it from telemetry.
 
-The link writes rows as telemetry arrives (one scalar write per field, no allocation);
-the formation law reads whole columns at once (``positions_enu()``, ``velocities_enu``).
+Every column is declared once, as a ``Column`` attribute of ``VehicleTable`` (dtype, fill
+value, unit, frame and meaning); reading one (``table.lat``, ``table.armed``) gives a
+read-only view of the used rows, typed and documented. The decoders below (one function
+per message, ``DECODERS``) are the only writers of telemetry: they store scalars into
+``table.store[name]``, the full-capacity arrays, with no allocation. Adding a telemetry
+field is one ``Column`` line and one line in its message's decoder, here.
+
 A vehicle gets its row when its first heartbeat is heard and keeps it for the table's
 life; rows are never reused, so a row index is a stable handle. The arrays grow by
-doubling; read them through the properties, which return views of the used rows (a
-view taken before the table grew keeps the old storage: take it again after growth).
+doubling; a view taken before the table grew keeps the old storage: take it again after
+growth.
 
-Units: degrees, metres, metres per second, seconds of the ground station's monotonic
-clock. NaN means "not heard yet".
+NaN means "not heard yet". Times are seconds of the ground station's mission clock.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import math
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
+from typing import Any, Generic, TypeVar, overload
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,9 +29,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mav
 
 from swarmgcs.geo import MissionFrame
 
-from .modes import Autopilot, FlightMode
+from .modes import Autopilot, FlightMode, decode_mode
 
-__all__ = ["TRACKED_MESSAGES", "VehicleState", "VehicleTable"]
+__all__ = ["DECODERS", "TRACKED_MESSAGES", "Column", "VehicleState", "VehicleTable"]
 
 TRACKED_MESSAGES: tuple[str, ...] = (
     "HEARTBEAT",
@@ -37,42 +44,52 @@ TRACKED_MESSAGES: tuple[str, ...] = (
 )
 """Messages whose per-vehicle rate the table keeps (columns of ``rates``)."""
 
-# name -> (dtype, per-row shape, fill value)
-_COLUMNS: dict[str, tuple[type | str, tuple[int, ...], object]] = {
-    "sysid": (np.int32, (), 0),  # the vehicle id: network * 256 + system id
-    "system_id": (np.int32, (), 0),  # MAVLink system id on the wire
-    "network": (np.int32, (), 0),
-    "compid": (np.int32, (), 0),
-    "autopilot": (np.int32, (), int(Autopilot.INVALID)),
-    "mav_type": (np.int32, (), 0),
-    "base_mode": (np.int32, (), 0),
-    "custom_mode": (np.int64, (), -1),
-    "system_status": (np.int32, (), 0),
-    "armed": (np.bool_, (), False),
-    "mode": (object, (), None),
-    "lat": (np.float64, (), np.nan),
-    "lon": (np.float64, (), np.nan),
-    "alt_msl": (np.float64, (), np.nan),
-    "alt_rel": (np.float64, (), np.nan),
-    "vel_enu_": (np.float64, (3,), np.nan),
-    "heading": (np.float64, (), np.nan),
-    "gps_fix": (np.int32, (), 0),
-    "satellites": (np.int32, (), -1),
-    "battery_voltage": (np.float64, (), np.nan),
-    "battery_remaining": (np.float64, (), np.nan),
-    "prearm": (np.int8, (), -1),  # SYS_STATUS pre-arm bit: 1 passing, 0 failing, -1 unknown
-    "landed_state": (np.int32, (), mav.MAV_LANDED_STATE_UNDEFINED),
-    "first_heard": (np.float64, (), np.nan),
-    "last_heard": (np.float64, (), np.nan),
-    "last_heartbeat": (np.float64, (), np.nan),
-    "last_position": (np.float64, (), np.nan),
-    "lost": (np.bool_, (), False),
-    "streams_requested": (np.bool_, (), False),
-    "packets_received": (np.int64, (), 0),
-    "packets_lost": (np.int64, (), 0),
-    "counts_": (np.int64, (len(TRACKED_MESSAGES),), 0),
-    "rates_": (np.float64, (len(TRACKED_MESSAGES),), 0.0),
-}
+D = TypeVar("D", bound=np.generic)
+_NAN = math.nan
+_UINT16_MAX = 0xFFFF
+_ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
+_PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
+
+
+class Column(Generic[D]):
+    """One declared column of the vehicle table. On a table it reads as a read-only view
+    of the used rows, shape (n, *shape); on the class it is this declaration."""
+
+    def __init__(
+        self,
+        dtype: type[D],
+        fill: Any,
+        doc: str,
+        *,
+        unit: str = "",
+        frame: str = "",
+        shape: tuple[int, ...] = (),
+    ) -> None:
+        self.dtype = np.dtype(dtype)
+        self.fill = fill
+        self.unit = unit
+        self.frame = frame
+        self.shape = shape
+        self.name = ""
+        where = ", ".join(x for x in (unit, frame) if x)
+        self.__doc__ = f"{doc} [{where}]" if where else doc
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    def allocate(self, capacity: int) -> np.ndarray:
+        return np.full((capacity, *self.shape), self.fill, dtype=self.dtype)
+
+    @overload
+    def __get__(self, table: None, owner: type | None = None) -> Column[D]: ...
+    @overload
+    def __get__(self, table: VehicleTable, owner: type | None = None) -> NDArray[D]: ...
+    def __get__(self, table, owner=None):
+        if table is None:
+            return self
+        view = table.store[self.name][: table._n]
+        view.flags.writeable = False
+        return view
 
 
 @dataclass(frozen=True, slots=True)
@@ -113,14 +130,68 @@ class VehicleState:
 class VehicleTable:
     """Array-backed state of every vehicle the ground station has heard."""
 
+    # ------------------------------------------------------------- identity
+    sysids = Column(np.int32, 0, "The vehicle id: network * 256 + MAVLink system id")
+    system_id = Column(np.int32, 0, "MAVLink system id on the wire")
+    network = Column(np.int32, 0, "The network (system id space) the vehicle is on")
+    compid = Column(np.int32, 0, "Component id the vehicle's autopilot speaks from")
+    # ------------------------------------------------------------- HEARTBEAT
+    autopilot = Column(np.int32, int(Autopilot.INVALID), "HEARTBEAT.autopilot (MAV_AUTOPILOT)")
+    mav_type = Column(np.int32, 0, "HEARTBEAT.type (MAV_TYPE)")
+    base_mode = Column(np.int32, 0, "HEARTBEAT.base_mode (MAV_MODE_FLAG bits)")
+    custom_mode = Column(np.int64, -1, "HEARTBEAT.custom_mode (-1: not heard)")
+    system_status = Column(np.int32, 0, "HEARTBEAT.system_status (MAV_STATE)")
+    armed = Column(np.bool_, False, "Motors armed (HEARTBEAT.base_mode SAFETY_ARMED)")
+    mode = Column(np.object_, None, "Flight mode of the vehicle's family; None: unknown")
+    last_heartbeat = Column(np.float64, _NAN, "When the last HEARTBEAT came", unit="s")
+    # ------------------------------------------------------------- GLOBAL_POSITION_INT
+    lat = Column(np.float64, _NAN, "Latitude", unit="deg", frame="WGS84")
+    lon = Column(np.float64, _NAN, "Longitude", unit="deg", frame="WGS84")
+    alt_msl = Column(np.float64, _NAN, "Altitude above mean sea level", unit="m")
+    alt_rel = Column(np.float64, _NAN, "Altitude above home", unit="m")
+    velocities_enu = Column(
+        np.float64, _NAN, "Velocity east, north, up", unit="m/s", frame="ENU", shape=(3,)
+    )
+    heading = Column(np.float64, _NAN, "Heading, clockwise from north", unit="deg")
+    last_position = Column(np.float64, _NAN, "When the last position came", unit="s")
+    # ------------------------------------------------------------- GPS, SYS_STATUS, ...
+    gps_fix = Column(np.int32, 0, "GPS_RAW_INT.fix_type (MAV_GPS_FIX_TYPE)")
+    satellites = Column(np.int32, -1, "Satellites visible (-1: unknown)")
+    battery_voltage = Column(np.float64, _NAN, "Battery voltage", unit="V")
+    battery_remaining = Column(np.float64, _NAN, "Battery remaining", unit="%")
+    prearm = Column(np.int8, -1, "SYS_STATUS pre-arm check: 1 passing, 0 failing, -1 unknown")
+    landed_state = Column(
+        np.int32, mav.MAV_LANDED_STATE_UNDEFINED, "EXTENDED_SYS_STATE (MAV_LANDED_STATE)"
+    )
+    # ------------------------------------------------------------- link bookkeeping
+    first_heard = Column(np.float64, _NAN, "When the vehicle was first heard", unit="s")
+    last_heard = Column(np.float64, _NAN, "When any message of it last came", unit="s")
+    lost = Column(np.bool_, False, "Silent for longer than the lost timeout")
+    streams_requested = Column(np.bool_, False, "Its telemetry streams have been asked for")
+    packets_received = Column(np.int64, 0, "Frames received (from sequence numbers)")
+    packets_lost = Column(np.int64, 0, "Frames lost (sequence gaps)")
+    counts = Column(
+        np.int64, 0, "Messages received per TRACKED_MESSAGES type", shape=(len(TRACKED_MESSAGES),)
+    )
+    rates = Column(
+        np.float64,
+        0.0,
+        "Measured rate per TRACKED_MESSAGES type",
+        unit="Hz",
+        shape=(len(TRACKED_MESSAGES),),
+    )
+
+    COLUMNS: tuple[Column[Any], ...] = ()
+    """Every declared column, in declaration order (filled below the class)."""
+
     def __init__(self, frame: MissionFrame | None = None, capacity: int = 32) -> None:
         self.frame = frame
         """The mission frame for ENU positions; None until the origin is known."""
         self._cap = max(1, int(capacity))
         self._n = 0
-        self._cols: dict[str, np.ndarray] = {}
-        for name, (dtype, shape, fill) in _COLUMNS.items():
-            self._cols[name] = np.full((self._cap, *shape), fill, dtype=dtype)
+        self.store: dict[str, np.ndarray] = {c.name: c.allocate(self._cap) for c in self.COLUMNS}
+        """Column name -> the full-capacity writable array: for the decoders (and the link's
+        bookkeeping) only; everyone else reads the column views."""
         self.rows: dict[int, int] = {}
         """System id -> row."""
         self.msg_column: dict[int, int] = {
@@ -132,12 +203,6 @@ class VehicleTable:
         self._enu_cache: tuple[int, MissionFrame | None, np.ndarray] | None = None
         self._rate_clock: float | None = None
         self._rate_counts = np.zeros((self._cap, len(TRACKED_MESSAGES)), dtype=np.int64)
-        self._bind()
-
-    def _bind(self) -> None:
-        # Attributes are the full-capacity arrays, for the writers' scalar stores.
-        for name, arr in self._cols.items():
-            setattr(self, "_" + name.rstrip("_"), arr)
 
     # ------------------------------------------------------------- rows
     def __len__(self) -> int:
@@ -155,20 +220,19 @@ class VehicleTable:
             self._grow(2 * self._cap)
         row = self._n
         self._n += 1
-        self._sysid[row] = sysid
+        self.store["sysids"][row] = sysid
         self.rows[sysid] = row
         return row
 
     def _grow(self, cap: int) -> None:
-        for name, (dtype, shape, fill) in _COLUMNS.items():
-            new = np.full((cap, *shape), fill, dtype=dtype)
-            new[: self._cap] = self._cols[name]
-            self._cols[name] = new
+        for c in self.COLUMNS:
+            new = c.allocate(cap)
+            new[: self._cap] = self.store[c.name]
+            self.store[c.name] = new
         counts = np.zeros((cap, len(TRACKED_MESSAGES)), dtype=np.int64)
         counts[: self._cap] = self._rate_counts
         self._rate_counts = counts
         self._cap = cap
-        self._bind()
 
     def row_of(self, sysid: int) -> int:
         """The row of a known vehicle (KeyError names the system id otherwise)."""
@@ -181,44 +245,19 @@ class VehicleTable:
         """Rows of several known vehicles, in the order given."""
         return np.fromiter((self.row_of(int(s)) for s in sysids), dtype=np.intp)
 
-    # ------------------------------------------------------------- columns (views)
+    # ------------------------------------------------------------- derived views
     def column(self, name: str) -> np.ndarray:
-        """Any column by name, as a view of the used rows."""
-        key = name if name in self._cols else name + "_"
-        return self._cols[key][: self._n]
-
-    def __getattr__(self, name: str) -> np.ndarray:
-        # Public read access to every column: table.lat, table.armed, table.gps_fix, ...
-        cols = self.__dict__.get("_cols")
-        if cols is not None and name in cols:
-            return cols[name][: self.__dict__["_n"]]
-        raise AttributeError(name)
-
-    @property
-    def sysids(self) -> NDArray[np.int32]:
-        """Vehicle ids by row (the MAVLink system id on network 0)."""
-        return self._cols["sysid"][: self._n]
-
-    @property
-    def velocities_enu(self) -> NDArray[np.float64]:
-        """(n, 3) velocity east, north, up (m/s)."""
-        return self._cols["vel_enu_"][: self._n]
-
-    @property
-    def counts(self) -> NDArray[np.int64]:
-        """(n, len(TRACKED_MESSAGES)) messages received per vehicle and type."""
-        return self._cols["counts_"][: self._n]
-
-    @property
-    def rates(self) -> NDArray[np.float64]:
-        """(n, len(TRACKED_MESSAGES)) measured messages per second per vehicle and type."""
-        return self._cols["rates_"][: self._n]
+        """Any column by name, as a read-only view of the used rows."""
+        col = getattr(type(self), name, None)
+        if not isinstance(col, Column):
+            raise KeyError(f"the vehicle table has no column {name!r}")
+        return col.__get__(self)
 
     @property
     def packet_loss(self) -> NDArray[np.float64]:
         """Fraction of each vehicle's frames lost (from sequence gaps)."""
-        rec = self._cols["packets_received"][: self._n].astype(np.float64)
-        lost = self._cols["packets_lost"][: self._n].astype(np.float64)
+        rec = self.store["packets_received"][: self._n].astype(np.float64)
+        lost = self.store["packets_lost"][: self._n].astype(np.float64)
         total = rec + lost
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(total > 0, lost / np.maximum(total, 1.0), 0.0)
@@ -238,24 +277,26 @@ class VehicleTable:
         ):
             return c[2]
         n = self._n
-        xyz = self.frame.to_local(self._lat[:n], self._lon[:n], self._alt_rel[:n])
+        st = self.store
+        xyz = self.frame.to_local(st["lat"][:n], st["lon"][:n], st["alt_rel"][:n])
         xyz.setflags(write=False)
         self._enu_cache = (self.position_version, self.frame, xyz)
         return xyz
 
     def alive(self) -> NDArray[np.bool_]:
         """Vehicles heard and not lost."""
-        return ~self._cols["lost"][: self._n] & ~np.isnan(self._cols["last_heard"][: self._n])
+        n = self._n
+        return ~self.store["lost"][:n] & ~np.isnan(self.store["last_heard"][:n])
 
     # ------------------------------------------------------------- rates
     def update_rates(self, now: float, smoothing: float = 0.5) -> None:
         """Refresh ``rates`` from the message counts since the last call (EMA)."""
         n = self._n
-        counts = self._cols["counts_"]
+        counts = self.store["counts"]
         if self._rate_clock is not None and now > self._rate_clock:
             dt = now - self._rate_clock
             inst = (counts[:n] - self._rate_counts[:n]) / dt
-            rates = self._cols["rates_"]
+            rates = self.store["rates"]
             old = rates[:n]
             # the first measurement of a stream is taken as it is; later ones are smoothed
             rates[:n] = np.where(old > 0, smoothing * old + (1.0 - smoothing) * inst, inst)
@@ -266,16 +307,16 @@ class VehicleTable:
     def state(self, sysid: int) -> VehicleState:
         """A copy of one vehicle's row."""
         r = self.row_of(sysid)
-        c = self._cols
+        c = self.store
         try:
             enu = tuple(float(v) for v in self.positions_enu()[r])
         except RuntimeError:
             enu = (np.nan, np.nan, np.nan)
         rec, lost = int(c["packets_received"][r]), int(c["packets_lost"][r])
         return VehicleState(
-            sysid=int(c["sysid"][r]),
+            sysid=int(c["sysids"][r]),
             network=int(c["network"][r]),
-            system_id=int(c["system_id"][r]) or int(c["sysid"][r]) & 0xFF,
+            system_id=int(c["system_id"][r]) or int(c["sysids"][r]) & 0xFF,
             autopilot=Autopilot.from_heartbeat(int(c["autopilot"][r])),
             mode=c["mode"][r],
             armed=bool(c["armed"][r]),
@@ -284,7 +325,7 @@ class VehicleTable:
             alt_rel=float(c["alt_rel"][r]),
             alt_msl=float(c["alt_msl"][r]),
             position_enu=enu,  # type: ignore[arg-type]
-            velocity_enu=tuple(float(v) for v in c["vel_enu_"][r]),  # type: ignore[arg-type]
+            velocity_enu=tuple(float(v) for v in c["velocities_enu"][r]),  # type: ignore[arg-type]
             heading=float(c["heading"][r]),
             gps_fix=int(c["gps_fix"][r]),
             satellites=int(c["satellites"][r]),
@@ -295,10 +336,75 @@ class VehicleTable:
             last_heard=float(c["last_heard"][r]),
             lost=bool(c["lost"][r]),
             packet_loss=lost / (rec + lost) if rec + lost else 0.0,
-            rates={name: float(c["rates_"][r, k]) for k, name in enumerate(TRACKED_MESSAGES)},
+            rates={name: float(c["rates"][r, k]) for k, name in enumerate(TRACKED_MESSAGES)},
         )
 
     def states(self, sysids: Sequence[int] | None = None) -> list[VehicleState]:
         """Copies of several rows (all, in sysid order, by default)."""
         ids = sorted(self.rows) if sysids is None else list(sysids)
         return [self.state(s) for s in ids]
+
+
+VehicleTable.COLUMNS = tuple(v for v in vars(VehicleTable).values() if isinstance(v, Column))
+
+
+# ================================================================ decoders
+# One per message: decode(table, message, row, now) stores its fields into the row.
+Decoder = Callable[[VehicleTable, Any, int, float], None]
+
+
+def decode_heartbeat(t: VehicleTable, m: Any, row: int, now: float) -> None:
+    st = t.store
+    st["last_heartbeat"][row] = now
+    st["autopilot"][row] = m.autopilot
+    st["mav_type"][row] = m.type
+    st["base_mode"][row] = m.base_mode
+    st["system_status"][row] = m.system_status
+    st["armed"][row] = bool(m.base_mode & _ARMED)
+    if m.custom_mode != st["custom_mode"][row] or st["mode"][row] is None:
+        st["custom_mode"][row] = m.custom_mode
+        st["mode"][row] = decode_mode(m.autopilot, m.custom_mode, m.base_mode)
+
+
+def decode_global_position_int(t: VehicleTable, m: Any, row: int, now: float) -> None:
+    st = t.store
+    st["lat"][row] = m.lat * 1e-7
+    st["lon"][row] = m.lon * 1e-7
+    st["alt_msl"][row] = m.alt * 1e-3
+    st["alt_rel"][row] = m.relative_alt * 1e-3
+    v = st["velocities_enu"]  # NED cm/s -> ENU m/s, scalar stores (geo.ned_to_enu allocates)
+    v[row, 0] = m.vy * 0.01
+    v[row, 1] = m.vx * 0.01
+    v[row, 2] = m.vz * -0.01
+    st["heading"][row] = m.hdg * 0.01 if m.hdg != _UINT16_MAX else _NAN
+    st["last_position"][row] = now
+    t.position_version += 1
+
+
+def decode_gps_raw_int(t: VehicleTable, m: Any, row: int, now: float) -> None:
+    st = t.store
+    st["gps_fix"][row] = m.fix_type
+    st["satellites"][row] = m.satellites_visible if m.satellites_visible != 255 else -1
+
+
+def decode_sys_status(t: VehicleTable, m: Any, row: int, now: float) -> None:
+    st = t.store
+    volts = m.voltage_battery * 1e-3 if m.voltage_battery != _UINT16_MAX else _NAN
+    st["battery_voltage"][row] = volts
+    st["battery_remaining"][row] = m.battery_remaining if m.battery_remaining >= 0 else _NAN
+    if m.onboard_control_sensors_present & _PREARM:
+        st["prearm"][row] = 1 if m.onboard_control_sensors_health & _PREARM else 0
+
+
+def decode_extended_sys_state(t: VehicleTable, m: Any, row: int, now: float) -> None:
+    t.store["landed_state"][row] = m.landed_state
+
+
+DECODERS: dict[int, Decoder] = {
+    mav.MAVLINK_MSG_ID_HEARTBEAT: decode_heartbeat,
+    mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: decode_global_position_int,
+    mav.MAVLINK_MSG_ID_GPS_RAW_INT: decode_gps_raw_int,
+    mav.MAVLINK_MSG_ID_SYS_STATUS: decode_sys_status,
+    mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: decode_extended_sys_state,
+}
+"""Message id -> the decoder that stores it into the table."""
