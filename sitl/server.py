@@ -619,7 +619,7 @@ class Server:
     def tick(self) -> None:
         """Advance simulated time by one tick and send what is due."""
         fleet = self.fleet
-        fleet.apply_targets()
+        fleet.guided.apply()
         fleet.world.step(self.steps_per_tick)
         fleet.tick(self.tick_s)
         fleet.telemetry.tick(fleet.world.time_s)

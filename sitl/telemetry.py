@@ -21,17 +21,19 @@ sign, yaw (from north, clockwise) = pi/2 - yaw (from east, counter-clockwise).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import dynamics
+from sitl import battery, dynamics, prearm
 from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
 
 if TYPE_CHECKING:
     from sitl.geodesy import LocalTangentPlane
+    from sitl.state import VehicleStates
     from sitl.world import World
 
 M = mavlink
@@ -131,52 +133,29 @@ def yaw_ned(yaw_enu: np.ndarray) -> np.ndarray:
     return (np.pi / 2.0 - yaw_enu + np.pi) % (2.0 * np.pi) - np.pi
 
 
-class TelemetrySource(Protocol):
-    """What :class:`Telemetry` reads of the vehicles it speaks for: exactly these members of
-    :class:`sitl.vehicle.Fleet` (which satisfies it structurally; this module does not import
-    sitl.vehicle, which imports this one). Arrays are (N,) or (N, 3), one row per vehicle, and
-    are read afresh on every access (the Fleet rebinds some of them, e.g. the battery current).
-    """
-
-    n: int
-    world: World
-    ltp: LocalTangentPlane
-    unix_epoch_s: float
-    mav: list[mavlink.MAVLink]
-    """One pymavlink encoder per vehicle (frames into the vehicle's outbox)."""
-    mode: np.ndarray
-    armed: np.ndarray
-    landed_state: np.ndarray
-    target: np.ndarray
-    failsafe_gcs: np.ndarray
-    origin_enu: np.ndarray
-    home_enu: np.ndarray
-    battery_current_a: np.ndarray
-
-    @property
-    def now(self) -> float:
-        """s: simulated time."""
-        ...
-
-    def flying(self) -> np.ndarray: ...
-
-    def gps_ok(self) -> np.ndarray: ...
-
-    def prearm_ok(self) -> np.ndarray: ...
-
-    def battery_remaining(self) -> np.ndarray: ...
-
-    def battery_voltage(self) -> np.ndarray: ...
-
-
 class Telemetry:
-    """Stream scheduling and encoding for all vehicles of a :class:`TelemetrySource`
-    (in the simulator, a :class:`~sitl.vehicle.Fleet`)."""
+    """Stream scheduling and encoding for every vehicle of ``states``, as the physics of
+    ``world`` about ``ltp`` has them, framed by their encoders ``mav`` (one pymavlink
+    ``MAVLink`` per vehicle, framing into that vehicle's outbox)."""
 
-    def __init__(self, fleet: TelemetrySource, *, tick_s: float) -> None:
-        self.fleet = fleet
+    def __init__(
+        self,
+        states: VehicleStates,
+        world: World,
+        ltp: LocalTangentPlane,
+        mav: Sequence[mavlink.MAVLink],
+        *,
+        tick_s: float,
+        unix_epoch_s: float = 0.0,
+    ) -> None:
+        self.states = states
+        self.world = world
+        self.ltp = ltp
+        self.mav = mav
+        self.unix_epoch_s = unix_epoch_s
+        """s: the UNIX time that simulated time 0 stands for (SYSTEM_TIME)."""
         self.tick_s = tick_s
-        n = fleet.n
+        n = states.n
         default = np.array([1.0 / s.default_hz if s.default_hz > 0 else np.inf for s in STREAMS])
         self.default_interval = default
         self.interval = np.repeat(np.maximum(default, tick_s)[:, None], n, axis=1)
@@ -219,7 +198,7 @@ class Telemetry:
         else:
             return M.MAV_RESULT_DENIED
         self.interval[k, i] = value
-        self.next_due[k, i] = self._next_any = self.fleet.now
+        self.next_due[k, i] = self._next_any = self.world.time_s
         return M.MAV_RESULT_ACCEPTED
 
     def report_interval(self, i: int, msg_id: int) -> int:
@@ -231,7 +210,7 @@ class Telemetry:
             us = -1
         else:
             us = round(self.interval[k, i] * 1e6)
-        self.fleet.mav[i].message_interval_send(msg_id & 0xFFFF, us)
+        self.mav[i].message_interval_send(msg_id & 0xFFFF, us)
         return M.MAV_RESULT_ACCEPTED
 
     def set_group_rate(self, i: int, group: int, rate_hz: float) -> None:
@@ -240,7 +219,7 @@ class Telemetry:
         for k, s in enumerate(STREAMS):
             if s.group >= 0 and group in (s.group, M.MAV_DATA_STREAM_ALL):
                 self.interval[k, i] = value
-                self.next_due[k, i] = self._next_any = self.fleet.now
+                self.next_due[k, i] = self._next_any = self.world.time_s
 
     # ---- sending --------------------------------------------------------------------------
     def tick(self, now: float) -> None:
@@ -268,15 +247,15 @@ class Telemetry:
         enc = self._encoders.get(msg_id)
         if enc is None:
             return False
-        enc(np.array([i]), self.fleet.now)
+        enc(np.array([i]), self.world.time_s)
         return True
 
     # ---- encoders: rows (K,) -> K messages ---------------------------------------------------
     def _heartbeat(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        armed = f.armed[rows]
-        flying = f.flying()[rows]
-        mode = f.mode[rows]
+        vs = self.states
+        armed = vs.armed[rows]
+        flying = vs.flying()[rows]
+        mode = vs.mode[rows]
         pilotless = np.isin(
             mode, [int(m) for m, s in MODES.items() if s.behaviour is Behaviour.NO_PILOT]
         )
@@ -288,10 +267,10 @@ class Telemetry:
             | np.where(armed, M.MAV_MODE_FLAG_SAFETY_ARMED, 0)
         )
         status = np.where(
-            f.failsafe_gcs[rows],
+            vs.failsafe_gcs[rows],
             M.MAV_STATE_CRITICAL,
             np.where(
-                f.landed_state[rows] == LandedState.ON_GROUND,
+                vs.landed_state[rows] == LandedState.ON_GROUND,
                 M.MAV_STATE_STANDBY,
                 M.MAV_STATE_ACTIVE,
             ),
@@ -299,38 +278,38 @@ class Telemetry:
         for i, b, m, st in zip(
             rows.tolist(), base.tolist(), mode.tolist(), status.tolist(), strict=True
         ):
-            f.mav[i].heartbeat_send(
+            self.mav[i].heartbeat_send(
                 M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, b, m, st, 3
             )
 
     def _sys_status(self, rows: np.ndarray, now: float) -> None:
         """As ArduPilot: MAV_SYS_STATUS_PREARM_CHECK is present and enabled on every vehicle
-        and healthy where its pre-arm checks pass (``Fleet.prearm_ok``); GPS likewise."""
-        f = self.fleet
+        and healthy where its pre-arm checks pass (:func:`sitl.prearm.ok`); GPS likewise."""
+        vs = self.states
         health = np.full(rows.size, SENSORS_PRESENT, dtype=np.int64)
-        health &= ~np.where(f.gps_ok()[rows], 0, M.MAV_SYS_STATUS_SENSOR_GPS)
-        health &= ~np.where(f.prearm_ok()[rows], 0, M.MAV_SYS_STATUS_PREARM_CHECK)
-        mv = _ints(f.battery_voltage()[rows] * 1000.0, 0, 65535)
-        ca = _ints(f.battery_current_a[rows] * 100.0, -1, 32767)
-        pct = _ints(f.battery_remaining()[rows] * 100.0, 0, 100)
+        health &= ~np.where(vs.gps_ok()[rows], 0, M.MAV_SYS_STATUS_SENSOR_GPS)
+        health &= ~np.where(prearm.ok(vs)[rows], 0, M.MAV_SYS_STATUS_PREARM_CHECK)
+        mv = _ints(battery.voltage(vs)[rows] * 1000.0, 0, 65535)
+        ca = _ints(vs.battery_current_a[rows] * 100.0, -1, 32767)
+        pct = _ints(battery.remaining(vs)[rows] * 100.0, 0, 100)
         for i, h, v, c, p in zip(rows.tolist(), health.tolist(), mv, ca, pct, strict=True):
-            f.mav[i].sys_status_send(
+            self.mav[i].sys_status_send(
                 SENSORS_PRESENT, SENSORS_PRESENT, h, 150, v, c, p, 0, 0, 0, 0, 0, 0, 0, 0, 0
             )
 
     def _gps(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """This tick's GPS fix for every vehicle (the receiver model advances once per tick)."""
         if self._fix is None or self._fix_tick != now:
-            self._fix = self.fleet.world.gps_fix(now - self._fix_time)
+            self._fix = self.world.gps_fix(now - self._fix_time)
             self._fix_time = self._fix_tick = now
         return self._fix
 
     def _gps_raw_int(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
+        vs = self.states
         pos, vel = self._gps(now)
         pos, vel = pos[rows], vel[rows]
-        ok = f.gps_ok()[rows]
-        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        ok = vs.gps_ok()[rows]
+        lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         speed = np.hypot(vel[:, 0], vel[:, 1])
         cog = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
         fix = np.where(ok, M.GPS_FIX_TYPE_3D_FIX, M.GPS_FIX_TYPE_NO_FIX).tolist()
@@ -342,7 +321,7 @@ class Telemetry:
         sats = np.where(ok, 10, 0).tolist()
         t_us = int(now * 1e6)
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].gps_raw_int_send(
+            self.mav[i].gps_raw_int_send(
                 t_us,
                 fix[k],
                 lat_i[k],
@@ -362,38 +341,37 @@ class Telemetry:
             )
 
     def _global_position_int(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        w = f.world
+        vs = self.states
+        w = self.world
         pos, vel = w.position_enu[rows], w.velocity_enu[rows]
-        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         hdg = np.degrees(yaw_ned(w.euler[rows, 2])) % 360.0
         lat_i = _ints(lat * 1e7, -900000000, 900000000)
         lon_i = _ints(lon * 1e7, -1800000000, 1800000000)
         alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
-        rel_i = _ints((pos[:, 2] - f.home_enu[rows, 2]) * 1e3, -(2**31), 2**31 - 1)
+        rel_i = _ints((pos[:, 2] - vs.home_enu[rows, 2]) * 1e3, -(2**31), 2**31 - 1)
         vn = _ints(vel[:, 1] * 100.0, -32768, 32767)
         ve = _ints(vel[:, 0] * 100.0, -32768, 32767)
         vd = _ints(-vel[:, 2] * 100.0, -32768, 32767)
         hdg_i = [h % 36000 for h in _ints(hdg * 100.0, 0, 36000)]
         t_ms = int(now * 1e3) & 0xFFFFFFFF
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].global_position_int_send(
+            self.mav[i].global_position_int_send(
                 t_ms, lat_i[k], lon_i[k], alt_i[k], rel_i[k], vn[k], ve[k], vd[k], hdg_i[k]
             )
 
     def _local_position_ned(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        w = f.world
-        d = w.position_enu[rows] - f.origin_enu[rows]
+        vs = self.states
+        w = self.world
+        d = w.position_enu[rows] - vs.origin_enu[rows]
         v = w.velocity_enu[rows]
         ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2], v[:, 1], v[:, 0], -v[:, 2]]))
         t_ms = int(now * 1e3) & 0xFFFFFFFF
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].local_position_ned_send(t_ms, *ned[k])
+            self.mav[i].local_position_ned_send(t_ms, *ned[k])
 
     def _attitude(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        w = f.world
+        w = self.world
         e = w.euler[rows]
         rate = w.state[rows][:, dynamics.W]
         att = _floats(
@@ -403,46 +381,45 @@ class Telemetry:
         )
         t_ms = int(now * 1e3) & 0xFFFFFFFF
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].attitude_send(t_ms, *att[k])
+            self.mav[i].attitude_send(t_ms, *att[k])
 
     def _extended_sys_state(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        for i, ls in zip(rows.tolist(), f.landed_state[rows].tolist(), strict=True):
-            f.mav[i].extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, ls)
+        vs = self.states
+        for i, ls in zip(rows.tolist(), vs.landed_state[rows].tolist(), strict=True):
+            self.mav[i].extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, ls)
 
     def _system_time(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        t_unix = int((f.unix_epoch_s + now) * 1e6)
+        t_unix = int((self.unix_epoch_s + now) * 1e6)
         t_ms = int(now * 1e3) & 0xFFFFFFFF
         for i in rows.tolist():
-            f.mav[i].system_time_send(t_unix, t_ms)
+            self.mav[i].system_time_send(t_unix, t_ms)
 
     def _home_position(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        home = f.home_enu[rows]
-        lat, lon, alt = f.ltp.enu_to_geodetic(home)
+        vs = self.states
+        home = vs.home_enu[rows]
+        lat, lon, alt = self.ltp.enu_to_geodetic(home)
         lat_i = _ints(lat * 1e7, -900000000, 900000000)
         lon_i = _ints(lon * 1e7, -1800000000, 1800000000)
         alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
-        d = home - f.origin_enu[rows]
+        d = home - vs.origin_enu[rows]
         ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2]]))
         t_us = int(now * 1e6)
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].home_position_send(
+            self.mav[i].home_position_send(
                 lat_i[k], lon_i[k], alt_i[k], *ned[k], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us
             )
 
     def _position_target(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
-        has = f.flying()[rows] & np.isin(f.mode[rows], [Mode.GUIDED, Mode.RTL])
+        vs = self.states
+        has = vs.flying()[rows] & np.isin(vs.mode[rows], [Mode.GUIDED, Mode.RTL])
         rows = rows[has]
         if rows.size == 0:
             return
-        sp = f.world.setpoints
+        sp = self.world.setpoints
         pos, vel = sp.position_enu[rows], sp.velocity_enu[rows]
-        lat, lon, alt = f.ltp.enu_to_geodetic(pos)
+        lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         vel_only = ~sp.position_valid[rows].all(axis=1)
-        posvel = ~vel_only & (f.target[rows] == Target.POSVEL)
+        posvel = ~vel_only & (vs.target[rows] == Target.POSVEL)
         mask = np.where(
             vel_only, _TARGET_MASK_VEL, np.where(posvel, _TARGET_MASK_POSVEL, _TARGET_MASK_POS)
         ).tolist()
@@ -452,7 +429,7 @@ class Telemetry:
         v = _floats(np.column_stack([vel[:, 1], vel[:, 0], -vel[:, 2]]))
         t_ms = int(now * 1e3) & 0xFFFFFFFF
         for k, i in enumerate(rows.tolist()):
-            f.mav[i].position_target_global_int_send(
+            self.mav[i].position_target_global_int_send(
                 t_ms,
                 M.MAV_FRAME_GLOBAL,
                 mask[k],
@@ -468,10 +445,9 @@ class Telemetry:
             )
 
     def _autopilot_version(self, rows: np.ndarray, now: float) -> None:
-        f = self.fleet
         for i in rows.tolist():
             uid = (0x5357 << 48) | i  # unique per simulated vehicle
-            f.mav[i].autopilot_version_send(
+            self.mav[i].autopilot_version_send(
                 CAPABILITIES,
                 FLIGHT_SW_VERSION,
                 0,

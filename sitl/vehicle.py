@@ -1,26 +1,29 @@
 """Per-vehicle MAVLink behaviour of every simulated vehicle: ArduPilot Copter semantics.
 
 :class:`Fleet` is the autopilot of all N vehicles of one :class:`~sitl.world.World`.
-Its state is arrays, one row per vehicle (mode, armed, landed state, guided
-target kind, failsafe timers, battery, parameters). Two kinds of work:
+Its state is :class:`~sitl.state.VehicleStates` (``Fleet.states``), arrays with one
+row per vehicle (mode, armed, landed state, guided target kind, failsafe timers,
+battery, parameters), which the telemetry reads. Two kinds of work:
 
 * Reacting to a message (:meth:`Fleet.handle`): a command, a mode change, a
   parameter, a setpoint. This is scalar work for one row, dispatched through
   tables (message id -> handler, command id -> handler). Setpoints are queued and
-  converted to ENU in one vectorised batch at the next tick
-  (:meth:`Fleet.apply_targets`), because the physics only moves at ticks anyway.
+  converted to ENU in one vectorised batch at the next tick (``Fleet.guided``,
+  :mod:`sitl.guided`), because the physics only moves at ticks anyway.
 * Mode logic (:meth:`Fleet.tick`, once per server tick, e.g. 100 Hz): take-off
   completion, the guided setpoint timeout, landing descent, RTL stages,
-  touchdown, auto-disarm, the battery; the GCS failsafe check at ArduCopter's
-  3 Hz. Vectorised over rows; Python runs per vehicle only on the rare rows where
-  an event happens.
+  touchdown, auto-disarm, the battery (:mod:`sitl.battery`); the GCS failsafe
+  check at ArduCopter's 3 Hz. Vectorised over rows; Python runs per vehicle only
+  on the rare rows where an event happens.
 
+The parameter table is :mod:`sitl.paramtable`, the pre-arm checks :mod:`sitl.prearm`.
 The physics stays batched in the World; the Fleet only writes
 ``world.setpoints`` and ``world.motors``. Everything runs on simulated time,
 ``world.time_s``. Outgoing bytes are framed by one pymavlink ``MAVLink`` object
 per vehicle (srcSystem = sysid, srcComponent = 1, MAVLink 2 sequence numbers)
 into that vehicle's outbox; the server sends the outboxes. Telemetry streams
-live in :mod:`sitl.telemetry`. This module must not import swarmgcs.
+live in :mod:`sitl.telemetry` (:attr:`Fleet.telemetry`, built here over the same
+states and encoders). This module must not import swarmgcs.
 """
 
 from __future__ import annotations
@@ -32,12 +35,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import paramtable
+from sitl import battery, guided, paramtable, prearm
 from sitl.geodesy import LocalTangentPlane
-from sitl.modes import BOOT_MODE, MODES, Behaviour, LandedState, Mode, RtlPhase, Target
+from sitl.guided import GuidedTargets
+from sitl.modes import MODES, Behaviour, LandedState, Mode, RtlPhase, Target
 from sitl.modes import mode_from_number as _mode_from_number
 from sitl.params import Gains, Limits
 from sitl.paramtable import CASCADE_PARAMS, PARAM_LOOKUP, PARAMS
+from sitl.state import VehicleStates
 from sitl.telemetry import Telemetry
 from sitl.world import Motors, World
 
@@ -71,23 +76,7 @@ TEXT_MODE_NOT_ARMABLE = "Arm: Mode not armable"
 TEXT_NEED_FIX = "PreArm: Need 3D Fix"
 TEXT_NEED_POSITION = "Arm: Need Position Estimate"
 """The mandatory check (still made on a forced arm) of a mode that needs a position."""
-TEXT_GCS_FAILSAFE_ON = "Arm: GCS failsafe on"
-"""AP_Arming_Copter::gcs_failsafe_check while failsafe_gcs is set."""
-TEXT_BATTERY_LOW = "Arm: Battery 1 below minimum arming voltage"
-"""AP_BattMonitor's arming check: battery voltage below BATT_ARM_VOLT."""
-
-# Battery: ideal momentum theory for the rotors (T^1.5 / sqrt(2 rho A)) over an
-# efficiency, plus the avionics; a 3S LiPo with a linear discharge curve.
-AIR_DENSITY_KG_M3 = 1.225
-ROTOR_DISC_AREA_M2 = 4 * math.pi * 0.127**2
-"""m^2: four 10-inch rotors, the F450's usual props."""
-POWER_EFFICIENCY = 0.35
-"""Figure of merit times motor and ESC efficiency: hover draws about 8 A at 11.1 V."""
-AVIONICS_CURRENT_A = 0.3
-BATTERY_FULL_V = 12.6
-BATTERY_EMPTY_V = 10.5
-BATTERY_NOMINAL_V = 11.1
-BATTERY_RESISTANCE_OHM = 0.02
+# The pre-arm checks' own texts are in sitl.prearm and sitl.battery.
 
 # Plain ints for the vectorised code (enum attribute access is slow in 3.11).
 _ON_GROUND = int(LandedState.ON_GROUND)
@@ -95,8 +84,6 @@ _IN_AIR = int(LandedState.IN_AIR)
 _TAKEOFF = int(LandedState.TAKEOFF)
 _LANDING = int(LandedState.LANDING)
 _T_HOLD = int(Target.HOLD)
-_T_VELOCITY = int(Target.VELOCITY)
-_T_POSVEL = int(Target.POSVEL)
 _RTL_CLIMB = int(RtlPhase.CLIMB)
 _RTL_RETURN = int(RtlPhase.RETURN)
 _RTL_LOITER = int(RtlPhase.LOITER)
@@ -118,32 +105,6 @@ UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 SEVERITY_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 SEVERITY_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEVERITY_INFO = mavlink.MAV_SEVERITY_INFO
-
-# Frames of SET_POSITION_TARGET_GLOBAL_INT / COMMAND_INT by what their altitude means.
-_AMSL_FRAMES = frozenset({mavlink.MAV_FRAME_GLOBAL, mavlink.MAV_FRAME_GLOBAL_INT})
-_RELATIVE_FRAMES = frozenset(
-    {mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT}
-)
-_TERRAIN_FRAMES = frozenset(
-    {mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT}
-)
-GLOBAL_FRAMES = _AMSL_FRAMES | _RELATIVE_FRAMES | _TERRAIN_FRAMES
-_FRAME_CODE = {f: 0 for f in _AMSL_FRAMES} | {f: 1 for f in _RELATIVE_FRAMES}
-_FRAME_CODE |= {f: 2 for f in _TERRAIN_FRAMES}
-LOCAL_FRAMES = frozenset(
-    {
-        mavlink.MAV_FRAME_LOCAL_NED,
-        mavlink.MAV_FRAME_LOCAL_OFFSET_NED,
-        mavlink.MAV_FRAME_BODY_NED,
-        mavlink.MAV_FRAME_BODY_OFFSET_NED,
-    }
-)
-
-# POSITION_TARGET_TYPEMASK bits.
-_POS_BITS = 0b111
-_VEL_BITS = 0b111 << 3
-_YAW_IGNORE = 1 << 10
-_YAW_RATE_IGNORE = 1 << 11
 
 
 def _as_int(x: float, default: int = -1) -> int:
@@ -205,8 +166,6 @@ class Fleet:
         self.ltp = ltp
         self.n = n
         self.tick_s = tick_s
-        self.unix_epoch_s = unix_epoch_s
-        """s: the UNIX time that simulated time 0 stands for (SYSTEM_TIME)."""
         self.sysids: list[int] = [int(s) for s in sysids]
 
         # One encoder per vehicle; its file is the vehicle's outbox.
@@ -218,42 +177,15 @@ class Fleet:
             for i, s in enumerate(self.sysids)
         ]
 
-        pos = world.position_enu
-        self.mode = np.full(n, int(BOOT_MODE), dtype=np.int16)
-        self.armed = np.zeros(n, dtype=bool)
-        self.landed_state = np.where(world.on_ground, _ON_GROUND, _IN_AIR).astype(np.int8)
-        self.origin_enu = pos.copy()
-        """(N, 3) m, ENU: the EKF origin (boot position); LOCAL_POSITION_NED is relative to it."""
-        self.home_enu = pos.copy()
-        """(N, 3) m, ENU: home, reset to the current position at arming."""
-        self.epoch = np.zeros(n, dtype=np.int64)
-        """(N,) bumped by every mode change, take-off or reposition: older queued targets drop."""
-        self.target = np.full(n, _T_HOLD, dtype=np.int8)
-        self.target_time = np.zeros(n)
-        """(N,) s: when the last guided velocity / position+velocity target arrived."""
-        self.yaw_rate = np.zeros(n)
-        """(N,) rad/s ENU: guided yaw-rate target (integrated into the yaw setpoint)."""
-        self.takeoff_z = np.zeros(n)
-        self.takeoff_time = np.full(n, -np.inf)
-        self.ground_since = np.zeros(n)
-        """(N,) s: when the vehicle was last armed on, or landed on, the ground."""
-        self.land_pause_until = np.full(n, -np.inf)
-        self.rtl_phase = np.zeros(n, dtype=np.int8)
-        self.rtl_z = np.zeros(n)
-        self.rtl_loiter_until = np.zeros(n)
-        self.gcs_seen = np.full(n, -np.inf)
-        """(N,) s: last HEARTBEAT from SYSID_MYGCS (-inf: never, so no failsafe yet)."""
-        self.failsafe_gcs = np.zeros(n, dtype=bool)
-        """(N,) bool: in the GCS failsafe (set and cleared only by the 3 Hz check)."""
+        self.states = VehicleStates.boot(
+            world.position_enu,
+            world.on_ground,
+            paramtable.defaults(world.frame, sysids),
+            current_a=battery.AVIONICS_CURRENT_A,
+        )
+        """Every vehicle's autopilot state (mode, arming, targets, timers, battery, parameters)."""
         self._failsafe_slot = self._check_slot(world.time_s)
         """The last FS_GCS_CHECK_PERIOD_S slot of simulated time the check ran in."""
-        self.speed_override = np.full((n, 3), np.nan)
-        """(N, 3) m/s: DO_CHANGE_SPEED's horizontal, up, down limits (NaN: the parameters)."""
-        self.battery_used_mah = np.zeros(n)
-        self.battery_current_a = np.full(n, AVIONICS_CURRENT_A)
-
-        frame = world.frame
-        self.params = paramtable.defaults(frame, sysids)
 
         self.counters = {
             name: np.zeros(n, dtype=np.int64)
@@ -272,15 +204,21 @@ class Fleet:
         (the --state-dir store listens here)."""
         self._after_ack: list[Callable[[], object]] = []
         """Replies that go out after the COMMAND_ACK of the command that asked for them."""
-        self._pending_global: list[tuple] = []
-        self._pending_enu: list[tuple] = []
+        self.guided = GuidedTargets(
+            self.states,
+            world,
+            ltp,
+            ignored=self.counters["rx_ignored"],
+            stop=lambda rows: self._hold(rows, stopping=True),
+        )
+        """SET_POSITION_TARGET_* queued as they come, applied at the next tick."""
         self._handlers: dict[int, Callable] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
             mavlink.MAVLINK_MSG_ID_COMMAND_LONG: self._on_command_long,
             mavlink.MAVLINK_MSG_ID_COMMAND_INT: self._on_command_int,
             mavlink.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
-            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self._on_target_global,
-            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self._on_target_local,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: self.guided.on_global,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self.guided.on_local,
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: self._on_param_request_list,
             mavlink.MAVLINK_MSG_ID_PARAM_REQUEST_READ: self._on_param_request_read,
             mavlink.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
@@ -302,8 +240,10 @@ class Fleet:
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
         }
-        self._thrust_coefficient = frame.rotors.thrust_coefficient
-        self.telemetry = Telemetry(self, tick_s=tick_s)
+        self._thrust_coefficient = world.frame.rotors.thrust_coefficient
+        self.telemetry = Telemetry(
+            self.states, world, ltp, self.mav, tick_s=tick_s, unix_epoch_s=unix_epoch_s
+        )
 
     # ---- derived state ---------------------------------------------------------------------
     @property
@@ -311,65 +251,25 @@ class Fleet:
         """s: simulated time."""
         return self.world.time_s
 
-    def gps_ok(self) -> np.ndarray:
-        """(N,) bool: the GPS has a 3D fix."""
-        return self.params["SIM_GPS_DISABLE"] == 0
-
-    def flying(self) -> np.ndarray:
-        """(N,) bool: armed and not on the ground (taking off, in the air or landing)."""
-        return self.armed & (self.landed_state != _ON_GROUND)
-
-    def prearm_ok(self) -> np.ndarray:
-        """(N,) bool: ArduCopter's pre-arm checks pass (the SYS_STATUS PREARM_CHECK health).
-
-        They are: a GPS fix if the current mode needs one, no GCS failsafe
-        (AP_Arming_Copter::gcs_failsafe_check), and the battery at or above
-        BATT_ARM_VOLT when that is set. An armed vehicle passes: ArduCopter stops
-        running them once armed.
-        """
-        needs_gps = np.isin(self.mode, [int(m) for m, s in MODES.items() if s.requires_gps])
-        gps = self.gps_ok() | ~needs_gps
-        return self.armed | (gps & ~self.failsafe_gcs & ~self.battery_below_arming())
-
-    def prearm_failures(self, i: int) -> list[str]:
-        """STATUSTEXTs of vehicle i's failing pre-arm checks that a forced arm skips, in
-        ArduCopter's order; all of them, as run_pre_arm_checks reports every failure."""
-        failures = []
-        if self.failsafe_gcs[i]:
-            failures.append(TEXT_GCS_FAILSAFE_ON)
-        if self.battery_below_arming()[i]:
-            failures.append(TEXT_BATTERY_LOW)
-        return failures
-
-    def battery_below_arming(self) -> np.ndarray:
-        """(N,) bool: BATT_ARM_VOLT (V) is set (> 0) and the battery voltage is below it."""
-        limit = self.params["BATT_ARM_VOLT"]
-        return (limit > 0.0) & (self.battery_voltage() < limit)
+    @property
+    def armed(self) -> np.ndarray:
+        """(N,) bool: ``states.armed`` (read by tests/test_fast_mission.py)."""
+        return self.states.armed
 
     def landing_rows(self) -> np.ndarray:
         """(N,) bool: in a landing descent (LAND, or the last stage of RTL)."""
-        return (self.mode == _MODE_LAND) | (
-            (self.mode == _MODE_RTL) & (self.rtl_phase == _RTL_DESCEND)
-        )
-
-    def battery_remaining(self) -> np.ndarray:
-        """(N,) fraction 0..1 of the battery left."""
-        cap = self.params["BATT_CAPACITY"]
-        return np.clip(1.0 - self.battery_used_mah / cap, 0.0, 1.0)
-
-    def battery_voltage(self) -> np.ndarray:
-        """(N,) V: open-circuit voltage from the charge left, minus the sag under load."""
-        ocv = BATTERY_EMPTY_V + (BATTERY_FULL_V - BATTERY_EMPTY_V) * self.battery_remaining()
-        return ocv - BATTERY_RESISTANCE_OHM * self.battery_current_a
+        vs = self.states
+        return (vs.mode == _MODE_LAND) | ((vs.mode == _MODE_RTL) & (vs.rtl_phase == _RTL_DESCEND))
 
     def speed_limits(self, i: int) -> tuple[float, float, float]:
         """m/s: vehicle i's horizontal, climb and descent limits (DO_CHANGE_SPEED or params)."""
+        vs = self.states
         base = (
-            self.params["WPNAV_SPEED"][i] / 100.0,
-            self.params["WPNAV_SPEED_UP"][i] / 100.0,
-            self.params["WPNAV_SPEED_DN"][i] / 100.0,
+            vs.params["WPNAV_SPEED"][i] / 100.0,
+            vs.params["WPNAV_SPEED_UP"][i] / 100.0,
+            vs.params["WPNAV_SPEED_DN"][i] / 100.0,
         )
-        o = self.speed_override[i]
+        o = vs.speed_override[i]
         return tuple(float(b if np.isnan(v) else v) for b, v in zip(base, o, strict=True))
 
     # ---- messages in -----------------------------------------------------------------------
@@ -393,16 +293,16 @@ class Fleet:
 
     def heartbeat_from(self, source_system: int, rows: np.ndarray | None = None) -> None:
         """A HEARTBEAT from ``source_system`` reached ``rows`` (all vehicles if None)."""
-        mine = self.params["SYSID_MYGCS"] == source_system
+        mine = self.states.params["SYSID_MYGCS"] == source_system
         if rows is not None:
             sel = np.zeros(self.n, dtype=bool)
             sel[rows] = True
             mine &= sel
-        self.gcs_seen[mine] = self.now
+        self.states.gcs_seen[mine] = self.now
 
     def _on_heartbeat(self, i: int, msg) -> None:
-        if msg.get_srcSystem() == self.params["SYSID_MYGCS"][i]:
-            self.gcs_seen[i] = self.now
+        if msg.get_srcSystem() == self.states.params["SYSID_MYGCS"][i]:
+            self.states.gcs_seen[i] = self.now
 
     def _on_timesync(self, i: int, msg) -> None:
         if msg.tc1 == 0:  # a request: answer with our clock (ns of simulated time)
@@ -463,57 +363,59 @@ class Fleet:
 
     def arm(self, i: int, *, force: bool = False) -> int:
         """Arm vehicle i as ArduPilot would: the mode must allow it and, if it needs one, a
-        fix; then the pre-arm checks (:meth:`prearm_failures`), which ``force`` (param2
+        fix; then the pre-arm checks (:func:`sitl.prearm.failures`), which ``force`` (param2
         2989) skips. Every failing check sends its STATUSTEXT before the FAILED ack."""
-        if self.armed[i]:
+        vs = self.states
+        if vs.armed[i]:
             return ACCEPTED
-        spec = MODES[Mode(int(self.mode[i]))]
+        spec = MODES[Mode(int(vs.mode[i]))]
         if not spec.allows_arming:
             self.text(i, SEVERITY_CRITICAL, TEXT_MODE_NOT_ARMABLE)
             return FAILED
-        if spec.requires_gps and not self.gps_ok()[i]:
+        if spec.requires_gps and not vs.gps_ok()[i]:
             # Mandatory for a mode that needs a position, so the force value does not help.
             self.text(i, SEVERITY_CRITICAL, TEXT_NEED_POSITION if force else TEXT_NEED_FIX)
             return FAILED
-        failures = [] if force else self.prearm_failures(i)
+        failures = [] if force else prearm.failures(vs, i)
         for text in failures:
             self.text(i, SEVERITY_CRITICAL, text)
         if failures:
             return FAILED
         now = self.now
-        self.armed[i] = True
-        self.epoch[i] += 1
+        vs.armed[i] = True
+        vs.epoch[i] += 1
         if self.world.on_ground[i]:
             self.world.motors[i] = _M_IDLE
-            self.landed_state[i] = _ON_GROUND
-            self.ground_since[i] = now
+            vs.landed_state[i] = _ON_GROUND
+            vs.ground_since[i] = now
             self._hold(np.array([i]))
             self.world.setpoints.yaw_rad[i] = self.world.euler[i, 2]
-            self.home_enu[i] = self.world.position_enu[i]
+            vs.home_enu[i] = self.world.position_enu[i]
             self.telemetry.send_now(i, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
         else:  # armed while falling: the motors start and the mode takes over
             self.world.motors[i] = _M_ACTIVE
-            self.landed_state[i] = _IN_AIR
-            self._enter(i, Mode(int(self.mode[i])))
+            vs.landed_state[i] = _IN_AIR
+            self._enter(i, Mode(int(vs.mode[i])))
         self.text(i, SEVERITY_INFO, "Arming motors")
         return ACCEPTED
 
     def disarm(self, i: int, *, force: bool = False) -> int:
         """Disarm vehicle i; refused in the air unless forced (param2 21196)."""
-        if not self.armed[i]:
+        if not self.states.armed[i]:
             return ACCEPTED
-        if not force and self.landed_state[i] != _ON_GROUND:
+        if not force and self.states.landed_state[i] != _ON_GROUND:
             return FAILED
         self._disarm(i)
         return ACCEPTED
 
     def _disarm(self, i: int) -> None:
-        self.armed[i] = False
+        vs = self.states
+        vs.armed[i] = False
         self.world.motors[i] = _M_OFF
-        self.landed_state[i] = _ON_GROUND
-        self.target[i] = _T_HOLD
-        self.yaw_rate[i] = 0.0
-        self.epoch[i] += 1
+        vs.landed_state[i] = _ON_GROUND
+        vs.target[i] = _T_HOLD
+        vs.yaw_rate[i] = 0.0
+        vs.epoch[i] += 1
         self.text(i, SEVERITY_INFO, "Disarming motors")
 
     def _cmd_takeoff(self, i: int, c: VehicleCommand) -> int:
@@ -526,12 +428,13 @@ class Fleet:
 
     def takeoff(self, i: int, altitude_m: float) -> int:
         """Climb to ``altitude_m`` above home (ArduPilot Mode::do_user_takeoff's checks)."""
-        spec = MODES[Mode(int(self.mode[i]))]
-        if not (spec.user_takeoff and self.armed[i]):
+        vs = self.states
+        spec = MODES[Mode(int(vs.mode[i]))]
+        if not (spec.user_takeoff and vs.armed[i]):
             return FAILED
-        if self.landed_state[i] != _ON_GROUND:
+        if vs.landed_state[i] != _ON_GROUND:
             return FAILED  # can't take off again
-        target_z = self.home_enu[i, 2] + float(altitude_m)
+        target_z = vs.home_enu[i, 2] + float(altitude_m)
         if not math.isfinite(target_z) or target_z <= self.world.position_enu[i, 2]:
             return FAILED  # can't take off downwards
         sp = self.world.setpoints
@@ -539,13 +442,13 @@ class Fleet:
         sp.position_enu[i, 2] = target_z
         sp.velocity_enu[i] = 0.0
         sp.position_valid[i] = True
-        self.target[i] = _T_HOLD
-        self.yaw_rate[i] = 0.0
-        self.takeoff_z[i] = target_z
-        self.takeoff_time[i] = self.now
-        self.landed_state[i] = _TAKEOFF
+        vs.target[i] = _T_HOLD
+        vs.yaw_rate[i] = 0.0
+        vs.takeoff_z[i] = target_z
+        vs.takeoff_time[i] = self.now
+        vs.landed_state[i] = _TAKEOFF
         self.world.motors[i] = _M_ACTIVE
-        self.epoch[i] += 1
+        vs.epoch[i] += 1
         return ACCEPTED
 
     def _cmd_mode(self, i: int, mode: Mode) -> int:
@@ -575,28 +478,30 @@ class Fleet:
 
     def set_mode(self, i: int, mode: Mode, *, land_pause_s: float = 0.0) -> bool:
         """Change vehicle i's mode (ArduPilot Copter::set_mode); False if refused."""
-        if int(self.mode[i]) == mode:
+        vs = self.states
+        if int(vs.mode[i]) == mode:
             return True
         spec = MODES[mode]
-        if self.armed[i] and spec.requires_gps and not self.gps_ok()[i]:
+        if vs.armed[i] and spec.requires_gps and not vs.gps_ok()[i]:
             self.text(i, SEVERITY_WARNING, f"Mode change to {spec.name} failed: requires position")
             return False
-        if self.landed_state[i] in (_TAKEOFF, _LANDING):
-            self.landed_state[i] = _IN_AIR  # take-off / landing cancelled
-        self.mode[i] = mode
-        self.epoch[i] += 1
-        if not np.isnan(self.speed_override[i]).all():  # DO_CHANGE_SPEED lasts one mode
-            self.speed_override[i] = np.nan
+        if vs.landed_state[i] in (_TAKEOFF, _LANDING):
+            vs.landed_state[i] = _IN_AIR  # take-off / landing cancelled
+        vs.mode[i] = mode
+        vs.epoch[i] += 1
+        if not np.isnan(vs.speed_override[i]).all():  # DO_CHANGE_SPEED lasts one mode
+            vs.speed_override[i] = np.nan
             self._apply_cascade_params(i)
         self._enter(i, mode, land_pause_s=land_pause_s)
         return True
 
     def _enter(self, i: int, mode: Mode, *, land_pause_s: float = 0.0) -> None:
         """Initialise mode ``mode`` for vehicle i (its setpoints) from where it is now."""
+        vs = self.states
         rows = np.array([i])
-        self.target[i] = _T_HOLD
-        self.yaw_rate[i] = 0.0
-        if not self.flying()[i]:
+        vs.target[i] = _T_HOLD
+        vs.yaw_rate[i] = 0.0
+        if not vs.flying()[i]:
             self._hold(rows)
             return
         behaviour = MODES[mode].behaviour
@@ -607,17 +512,17 @@ class Fleet:
         elif behaviour is Behaviour.RETURN:
             stop = self._stopping_point(rows)
             z = self.world.position_enu[i, 2]
-            self.rtl_phase[i] = _RTL_CLIMB
-            self.rtl_z[i] = max(z, self.home_enu[i, 2] + self.params["RTL_ALT"][i] / 100.0)
+            vs.rtl_phase[i] = _RTL_CLIMB
+            vs.rtl_z[i] = max(z, vs.home_enu[i, 2] + vs.params["RTL_ALT"][i] / 100.0)
             sp = self.world.setpoints
             sp.position_enu[i, :2] = stop[0, :2]
-            sp.position_enu[i, 2] = self.rtl_z[i]
+            sp.position_enu[i, 2] = vs.rtl_z[i]
             sp.velocity_enu[i] = 0.0
             sp.position_valid[i] = True
         else:  # NO_PILOT: no throttle ever arrives, so it sinks
             sp = self.world.setpoints
             sp.position_valid[i] = False
-            sp.velocity_enu[i] = (0.0, 0.0, -self.params["LAND_SPEED"][i] / 100.0)
+            sp.velocity_enu[i] = (0.0, 0.0, -vs.params["LAND_SPEED"][i] / 100.0)
 
     def _stopping_point(self, rows: np.ndarray) -> np.ndarray:
         """(K, 3) m ENU: where the position PD brings each vehicle to rest without overshoot.
@@ -625,7 +530,7 @@ class Fleet:
         With the target at p + v kd/kp the PD's speed demand starts equal to v, so it
         decelerates smoothly onto the point (ArduPilot's get_stopping_point, for this PD).
         """
-        p = self.params
+        p = self.states.params
         with np.errstate(divide="ignore", invalid="ignore"):
             h = p["CSC_POS_KD"][rows] / p["CSC_POS_KP"][rows]
             v = p["CSC_ALT_KD"][rows] / p["CSC_ALT_KP"][rows]
@@ -640,48 +545,50 @@ class Fleet:
         )
         sp.velocity_enu[rows] = 0.0
         sp.position_valid[rows] = True
-        self.target[rows] = _T_HOLD
-        self.yaw_rate[rows] = 0.0
+        self.states.target[rows] = _T_HOLD
+        self.states.yaw_rate[rows] = 0.0
 
     def _start_landing(self, rows: np.ndarray, pause_s: float = 0.0) -> None:
+        vs = self.states
         sp = self.world.setpoints
         sp.position_enu[rows, :2] = self._stopping_point(rows)[:, :2]
         sp.position_valid[rows] = (True, True, False)
         sp.velocity_enu[rows] = 0.0
-        self.land_pause_until[rows] = self.now + pause_s
-        flying = self.flying()[rows]
-        self.landed_state[rows[flying]] = _LANDING
+        vs.land_pause_until[rows] = self.now + pause_s
+        flying = vs.flying()[rows]
+        vs.landed_state[rows[flying]] = _LANDING
 
     def _cmd_reposition(self, i: int, c: VehicleCommand) -> int:
+        vs = self.states
         change_mode = _as_int(c.param2, 0) & mavlink.MAV_DO_REPOSITION_FLAGS_CHANGE_MODE
-        if self.mode[i] != _MODE_GUIDED and not change_mode:
+        if vs.mode[i] != _MODE_GUIDED and not change_mode:
             return DENIED
         lat_e7, lon_e7 = (c.x, c.y) if c.frame is not None else (c.x * 1e7, c.y * 1e7)
         frame = c.frame if c.frame is not None else mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT
-        if not (abs(lat_e7) <= 90e7 and abs(lon_e7) <= 180e7) or frame not in GLOBAL_FRAMES:
+        if not (abs(lat_e7) <= 90e7 and abs(lon_e7) <= 180e7) or frame not in guided.GLOBAL_FRAMES:
             return DENIED
         if not math.isfinite(c.z):
             return DENIED
         if not self.set_mode(i, Mode.GUIDED):
             return FAILED
-        if not self.flying()[i]:
+        if not vs.flying()[i]:
             return ACCEPTED  # ArduPilot accepts it, but a landed copter does not move
-        enu = self._global_to_enu(
+        enu = self.guided.global_to_enu(
             np.array([i]),
             np.array([lat_e7]),
             np.array([lon_e7]),
             np.array([c.z]),
-            np.array([_FRAME_CODE[frame]]),
+            np.array([guided.FRAME_CODE[frame]]),
         )[0]
         sp = self.world.setpoints
         sp.position_enu[i] = enu
         sp.velocity_enu[i] = 0.0
         sp.position_valid[i] = True
-        self.target[i] = _T_HOLD
-        self.yaw_rate[i] = 0.0
-        if self.landed_state[i] == _TAKEOFF:
-            self.landed_state[i] = _IN_AIR
-        self.epoch[i] += 1
+        vs.target[i] = _T_HOLD
+        vs.yaw_rate[i] = 0.0
+        if vs.landed_state[i] == _TAKEOFF:
+            vs.landed_state[i] = _IN_AIR
+        vs.epoch[i] += 1
         return ACCEPTED
 
     def _cmd_change_speed(self, i: int, c: VehicleCommand) -> int:
@@ -690,15 +597,15 @@ class Fleet:
         axis = {0: 0, 1: 0, 2: 1, 3: 2}.get(_as_int(c.param1))
         if axis is None:
             return DENIED
-        if self.mode[i] not in (Mode.GUIDED, Mode.RTL):
+        if self.states.mode[i] not in (Mode.GUIDED, Mode.RTL):
             return FAILED
-        self.speed_override[i, axis] = c.param2
+        self.states.speed_override[i, axis] = c.param2
         self._apply_cascade_params(i)
         return ACCEPTED
 
     def _cmd_calibration(self, i: int, c: VehicleCommand) -> int:
         # ArduPilot: "*preflight*, remember?" The simulated sensors need no calibration.
-        return TEMPORARILY_REJECTED if self.armed[i] else ACCEPTED
+        return TEMPORARILY_REJECTED if self.states.armed[i] else ACCEPTED
 
     def _cmd_set_message_interval(self, i: int, c: VehicleCommand) -> int:
         return self.telemetry.set_interval(i, _as_int(c.param1), c.param2)
@@ -725,168 +632,12 @@ class Fleet:
             return
         self.telemetry.set_group_rate(i, msg.req_stream_id, rate)
 
-    # ---- guided targets ---------------------------------------------------------------------
-    def _on_target_global(self, i: int, msg) -> None:
-        frame = msg.coordinate_frame
-        if frame not in GLOBAL_FRAMES:
-            self.counters["rx_ignored"][i] += 1
-            return
-        self._pending_global.append(
-            (
-                i,
-                self.epoch[i],
-                _FRAME_CODE[frame],
-                msg.type_mask,
-                msg.lat_int,
-                msg.lon_int,
-                msg.alt,
-                msg.vx,
-                msg.vy,
-                msg.vz,
-                msg.yaw,
-                msg.yaw_rate,
-            )
-        )
-
-    def _on_target_local(self, i: int, msg) -> None:
-        frame = msg.coordinate_frame
-        if frame not in LOCAL_FRAMES:
-            self.counters["rx_ignored"][i] += 1
-            return
-        # NED -> ENU; body frames are rotated by the current heading (ArduPilot:
-        # rotate_body_frame_to_NE); offset frames are relative to the current position.
-        east, north, up = msg.y, msg.x, -msg.z
-        ve, vn, vu = msg.vy, msg.vx, -msg.vz
-        if frame in (mavlink.MAV_FRAME_BODY_NED, mavlink.MAV_FRAME_BODY_OFFSET_NED):
-            yaw = float(self.world.euler[i, 2])  # from east, CCW; body x is forward
-            c, s = math.cos(yaw), math.sin(yaw)
-            fwd, right = msg.x, msg.y
-            east, north = fwd * c + right * s, fwd * s - right * c
-            vf, vr = msg.vx, msg.vy
-            ve, vn = vf * c + vr * s, vf * s - vr * c
-        if frame == mavlink.MAV_FRAME_LOCAL_NED:
-            base = self.origin_enu[i]
-        else:
-            base = self.world.position_enu[i]
-        self._pending_enu.append(
-            (
-                i,
-                self.epoch[i],
-                msg.type_mask,
-                base[0] + east,
-                base[1] + north,
-                base[2] + up,
-                ve,
-                vn,
-                vu,
-                msg.yaw,
-                msg.yaw_rate,
-            )
-        )
-
-    def _global_to_enu(
-        self,
-        rows: np.ndarray,
-        lat_e7: np.ndarray,
-        lon_e7: np.ndarray,
-        alt: np.ndarray,
-        code: np.ndarray,
-    ) -> np.ndarray:
-        """(K, 3) m ENU of global targets; code 0 AMSL, 1 above home, 2 above terrain."""
-        ground_amsl = self.ltp.alt_m  # the simulated ground is flat at the origin's height
-        home_amsl = ground_amsl + self.home_enu[rows, 2]
-        amsl = np.where(code == 0, alt, np.where(code == 1, home_amsl + alt, ground_amsl + alt))
-        return self.ltp.geodetic_to_enu(lat_e7 * 1e-7, lon_e7 * 1e-7, amsl)
-
-    def apply_targets(self) -> None:
-        """Turn the guided targets queued since the last tick into setpoints, in one batch."""
-        if not (self._pending_global or self._pending_enu):
-            return
-        parts = []
-        if self._pending_global:
-            g = np.array(self._pending_global, dtype=float)
-            self._pending_global.clear()
-            uses_pos = (g[:, 3].astype(np.int64) & _POS_BITS) == 0
-            ok = ~uses_pos | ((np.abs(g[:, 4]) <= 90e7) & (np.abs(g[:, 5]) <= 180e7))
-            rows = g[:, 0].astype(np.int64)
-            enu = self._global_to_enu(rows, g[:, 4], g[:, 5], g[:, 6], g[:, 2])
-            # columns: row, epoch, mask, e, n, u, ve, vn, vu, yaw, yaw_rate
-            parts.append(
-                np.column_stack(
-                    [g[:, 0], g[:, 1], g[:, 3], enu, g[:, 8], g[:, 7], -g[:, 9], g[:, 10], g[:, 11]]
-                )[ok]
-            )
-            bad = rows[~ok]
-            np.add.at(self.counters["rx_ignored"], bad, 1)
-        if self._pending_enu:
-            parts.append(np.array(self._pending_enu, dtype=float).reshape(-1, 11))
-            self._pending_enu.clear()
-        t = np.concatenate(parts) if len(parts) > 1 else parts[0]
-        if t.shape[0] == 0:
-            return
-        # The last target of each vehicle wins.
-        rows_all = t[:, 0].astype(np.int64)
-        _, last = np.unique(rows_all[::-1], return_index=True)
-        t = t[t.shape[0] - 1 - last]
-        rows = t[:, 0].astype(np.int64)
-        mask = t[:, 2].astype(np.int64)
-        use_pos = (mask & _POS_BITS) == 0
-        use_vel = (mask & _VEL_BITS) == 0
-        finite = (~use_pos | np.all(np.isfinite(t[:, 3:6]), axis=1)) & (
-            ~use_vel | np.all(np.isfinite(t[:, 6:9]), axis=1)
-        )
-        live = (
-            (t[:, 1] == self.epoch[rows])
-            & (self.mode[rows] == _MODE_GUIDED)
-            & self.flying()[rows]
-            & finite
-        )
-        np.add.at(self.counters["rx_ignored"], rows[~live], 1)
-        t, rows, mask = t[live], rows[live], mask[live]
-        use_pos, use_vel = use_pos[live], use_vel[live]
-        if rows.size == 0:
-            return
-        sp = self.world.setpoints
-        now = self.now
-        # position and velocity, position only, velocity only; anything else stops.
-        both, pos_only, vel_only = use_pos & use_vel, use_pos & ~use_vel, ~use_pos & use_vel
-        r = rows[both]
-        sp.position_enu[r] = t[both, 3:6]
-        sp.velocity_enu[r] = t[both, 6:9]
-        sp.position_valid[r] = True
-        self.target[r] = _T_POSVEL
-        self.target_time[r] = now
-        r = rows[pos_only]
-        sp.position_enu[r] = t[pos_only, 3:6]
-        sp.velocity_enu[r] = 0.0
-        sp.position_valid[r] = True
-        self.target[r] = _T_HOLD
-        r = rows[vel_only]
-        sp.velocity_enu[r] = t[vel_only, 6:9]
-        sp.position_valid[r] = False
-        self.target[r] = _T_VELOCITY
-        self.target_time[r] = now
-        neither = ~(use_pos | use_vel)
-        if neither.any():
-            self._hold(rows[neither], stopping=True)
-        # Yaw: an angle (NED, from north clockwise) wins over a rate.
-        use_yaw = (mask & _YAW_IGNORE) == 0
-        use_rate = ~use_yaw & ((mask & _YAW_RATE_IGNORE) == 0)
-        yaw_ok = use_yaw & np.isfinite(t[:, 9])
-        sp.yaw_rad[rows[yaw_ok]] = np.pi / 2.0 - t[yaw_ok, 9]
-        self.yaw_rate[rows[yaw_ok]] = 0.0
-        rate_ok = use_rate & np.isfinite(t[:, 10])
-        self.yaw_rate[rows[rate_ok]] = -t[rate_ok, 10]
-        if rate_ok.any():
-            self.target_time[rows[rate_ok]] = now
-        self.landed_state[rows[self.landed_state[rows] == _TAKEOFF]] = _IN_AIR
-
     # ---- parameters ------------------------------------------------------------------------
     def _on_param_request_list(self, i: int, msg) -> None:
-        paramtable.send_all(self.mav[i], self.params, i)
+        paramtable.send_all(self.mav[i], self.states.params, i)
 
     def _on_param_request_read(self, i: int, msg) -> None:
-        if not paramtable.send_requested(self.mav[i], self.params, i, msg):
+        if not paramtable.send_requested(self.mav[i], self.states.params, i, msg):
             self.counters["rx_ignored"][i] += 1
 
     def _on_param_set(self, i: int, msg) -> None:
@@ -896,9 +647,9 @@ class Fleet:
             return  # ArduPilot does not answer a set of a parameter it does not have
         name = PARAMS[k].name
         if self.set_param(i, name, float(msg.param_value)) and self.on_param_set is not None:
-            self.on_param_set(i, name, float(self.params[name][i]))
+            self.on_param_set(i, name, float(self.states.params[name][i]))
         # Answer with the value now in force (unchanged if the new one was refused).
-        paramtable.send_value(self.mav[i], self.params, i, k, msg.param_id)
+        paramtable.send_value(self.mav[i], self.states.params, i, k, msg.param_id)
 
     def set_param(self, i: int, name: str, value: float) -> bool:
         """Make ``value`` vehicle i's parameter ``name`` (or a 4.7 alias) as PARAM_SET does:
@@ -909,14 +660,14 @@ class Fleet:
         if value is None:
             return False
         p = PARAMS[k]
-        self.params[p.name][i] = value
+        self.states.params[p.name][i] = value
         if p.name in CASCADE_PARAMS:
             self._apply_cascade_params(i)
         return True
 
     def _apply_cascade_params(self, i: int) -> None:
         """Vehicle i's cascade gains, tilt and speed limits from its parameters."""
-        v = {name: float(self.params[name][i]) for name in CASCADE_PARAMS}
+        v = {name: float(self.states.params[name][i]) for name in CASCADE_PARAMS}
         base = self.world.frame
         cascade = replace(
             base.cascade,
@@ -933,15 +684,16 @@ class Fleet:
     # ---- the tick --------------------------------------------------------------------------
     def tick(self, dt: float) -> None:
         """Mode logic for every vehicle after the world advanced ``dt`` seconds."""
+        vs = self.states
         now = self.now
-        if self.armed.any():
-            flying = self.flying()
-            self._tick_guided(now, dt, flying)
-            done = (self.landed_state == _TAKEOFF) & (
-                self.world.position_enu[:, 2] >= self.takeoff_z - TAKEOFF_DONE_M
+        if vs.armed.any():
+            flying = vs.flying()
+            self.guided.tick(now, dt, flying)
+            done = (vs.landed_state == _TAKEOFF) & (
+                self.world.position_enu[:, 2] >= vs.takeoff_z - TAKEOFF_DONE_M
             )
             if done.any():
-                self.landed_state[done] = _IN_AIR
+                vs.landed_state[done] = _IN_AIR
             self._tick_rtl(now, flying)
             landing = self.landing_rows()
             self._tick_descents(now, flying, landing)
@@ -949,7 +701,7 @@ class Fleet:
             self._tick_auto_disarm(now)
         if self._failsafe_check_due(now):
             self._tick_failsafe(now)
-        self._tick_battery(dt)
+        battery.tick(vs, self.world.rotor_speed, self._thrust_coefficient, dt)
 
     @staticmethod
     def _check_slot(time_s: float) -> int:
@@ -965,104 +717,82 @@ class Fleet:
         self._failsafe_slot = slot
         return True
 
-    def _tick_guided(self, now: float, dt: float, flying: np.ndarray) -> None:
-        """A position+velocity target moves with its velocity (ArduPilot integrates it),
-        a yaw rate turns the yaw target, and a moving target not renewed within
-        GUID_TIMEOUT stops."""
-        in_guided = self.mode == _MODE_GUIDED
-        guided = in_guided & flying
-        if not guided.any():
-            return
-        sp = self.world.setpoints
-        moving = guided & (self.target == _T_POSVEL)
-        if moving.any():
-            sp.position_enu[moving] += sp.velocity_enu[moving] * dt
-        turning = guided & (self.yaw_rate != 0.0)
-        if turning.any():
-            sp.yaw_rad[turning] += self.yaw_rate[turning] * dt
-        stale = in_guided & (now - self.target_time > self.params["GUID_TIMEOUT"])
-        stale &= (self.target != _T_HOLD) | (self.yaw_rate != 0.0)
-        if stale.any():
-            vel_rows = np.flatnonzero(stale & (self.target == _T_VELOCITY))
-            if vel_rows.size:
-                self._hold(vel_rows, stopping=True)
-            pv_rows = np.flatnonzero(stale & (self.target == _T_POSVEL))
-            sp.velocity_enu[pv_rows] = 0.0
-            self.target[stale] = _T_HOLD
-            self.yaw_rate[stale] = 0.0
-
     def _tick_rtl(self, now: float, flying: np.ndarray) -> None:
-        rtl = (self.mode == _MODE_RTL) & flying
+        vs = self.states
+        rtl = (vs.mode == _MODE_RTL) & flying
         if not rtl.any():
             return
         sp = self.world.setpoints
         pos = self.world.position_enu
-        climb = rtl & (self.rtl_phase == _RTL_CLIMB) & (pos[:, 2] >= self.rtl_z - RTL_CLIMB_DONE_M)
+        climb = rtl & (vs.rtl_phase == _RTL_CLIMB) & (pos[:, 2] >= vs.rtl_z - RTL_CLIMB_DONE_M)
         if climb.any():
-            self.rtl_phase[climb] = _RTL_RETURN
-            sp.position_enu[climb, :2] = self.home_enu[climb, :2]
-            sp.position_enu[climb, 2] = self.rtl_z[climb]
-        away = np.hypot(*(pos[:, :2] - self.home_enu[:, :2]).T)
-        arrived = rtl & (self.rtl_phase == _RTL_RETURN) & (away < RTL_ARRIVED_M)
+            vs.rtl_phase[climb] = _RTL_RETURN
+            sp.position_enu[climb, :2] = vs.home_enu[climb, :2]
+            sp.position_enu[climb, 2] = vs.rtl_z[climb]
+        away = np.hypot(*(pos[:, :2] - vs.home_enu[:, :2]).T)
+        arrived = rtl & (vs.rtl_phase == _RTL_RETURN) & (away < RTL_ARRIVED_M)
         if arrived.any():
-            self.rtl_phase[arrived] = _RTL_LOITER
-            self.rtl_loiter_until[arrived] = now + self.params["RTL_LOITER_TIME"][arrived] / 1e3
-        descend = rtl & (self.rtl_phase == _RTL_LOITER) & (now >= self.rtl_loiter_until)
+            vs.rtl_phase[arrived] = _RTL_LOITER
+            vs.rtl_loiter_until[arrived] = now + vs.params["RTL_LOITER_TIME"][arrived] / 1e3
+        descend = rtl & (vs.rtl_phase == _RTL_LOITER) & (now >= vs.rtl_loiter_until)
         if descend.any():
             rows = np.flatnonzero(descend)
-            self.rtl_phase[rows] = _RTL_DESCEND
+            vs.rtl_phase[rows] = _RTL_DESCEND
             self._start_landing(rows)
-            sp.position_enu[rows, :2] = self.home_enu[rows, :2]
+            sp.position_enu[rows, :2] = vs.home_enu[rows, :2]
 
     def _tick_descents(self, now: float, flying: np.ndarray, landing: np.ndarray) -> None:
+        vs = self.states
         sp = self.world.setpoints
         landing = landing & flying
         if landing.any():
-            alt = self.world.position_enu[:, 2] - self.home_enu[:, 2]
+            alt = self.world.position_enu[:, 2] - vs.home_enu[:, 2]
             high = np.where(
-                self.params["LAND_SPEED_HIGH"] > 0,
-                self.params["LAND_SPEED_HIGH"],
-                self.params["WPNAV_SPEED_DN"],
+                vs.params["LAND_SPEED_HIGH"] > 0,
+                vs.params["LAND_SPEED_HIGH"],
+                vs.params["WPNAV_SPEED_DN"],
             )
-            low = np.minimum(self.params["LAND_SPEED"], high)
-            speed = np.where(alt > self.params["LAND_ALT_LOW"] / 100.0, high, low) / 100.0
-            speed = np.where(now < self.land_pause_until, 0.0, speed)
+            low = np.minimum(vs.params["LAND_SPEED"], high)
+            speed = np.where(alt > vs.params["LAND_ALT_LOW"] / 100.0, high, low) / 100.0
+            speed = np.where(now < vs.land_pause_until, 0.0, speed)
             sp.velocity_enu[landing, 2] = -speed[landing]
-            self.landed_state[landing] = _LANDING
-        sinking = (self.mode == _MODE_STABILIZE) & flying
+            vs.landed_state[landing] = _LANDING
+        sinking = (vs.mode == _MODE_STABILIZE) & flying
         if sinking.any():
             sp.position_valid[sinking] = False
             sp.velocity_enu[sinking] = 0.0
-            sp.velocity_enu[sinking, 2] = -self.params["LAND_SPEED"][sinking] / 100.0
+            sp.velocity_enu[sinking, 2] = -vs.params["LAND_SPEED"][sinking] / 100.0
 
     def _tick_touchdown(self, now: float, landing: np.ndarray) -> None:
+        vs = self.states
         world = self.world
         down = (
-            self.armed
+            vs.armed
             & world.landed
-            & ((self.landed_state == _IN_AIR) | (self.landed_state == _LANDING))
+            & ((vs.landed_state == _IN_AIR) | (vs.landed_state == _LANDING))
             & (world.motors == _M_ACTIVE)
-            & (now - self.takeoff_time > TOUCHDOWN_GRACE_S)
+            & (now - vs.takeoff_time > TOUCHDOWN_GRACE_S)
         )
         # LAND (and RTL's descent) disarm at once on touchdown; an armed landed vehicle
         # in LAND disarms too.
-        disarm = (down | (self.armed & world.landed & ~self.flying())) & landing
+        disarm = (down | (vs.armed & world.landed & ~vs.flying())) & landing
         for i in np.flatnonzero(disarm):
             self._disarm(int(i))
         rest = down & ~disarm
         if rest.any():
-            self.landed_state[rest] = _ON_GROUND
+            vs.landed_state[rest] = _ON_GROUND
             world.motors[rest] = _M_IDLE
-            self.ground_since[rest] = now
+            vs.ground_since[rest] = now
             self._hold(np.flatnonzero(rest))
 
     def _tick_auto_disarm(self, now: float) -> None:
-        delay = self.params["DISARM_DELAY"]
+        vs = self.states
+        delay = vs.params["DISARM_DELAY"]
         idle = (
-            self.armed
-            & (self.landed_state == _ON_GROUND)
+            vs.armed
+            & (vs.landed_state == _ON_GROUND)
             & (delay > 0)
-            & (now - self.ground_since >= delay)
+            & (now - vs.ground_since >= delay)
         )
         for i in np.flatnonzero(idle):
             self._disarm(int(i))
@@ -1075,26 +805,28 @@ class Fleet:
         FS_GCS_ENABLE is set to 0 stays on). Silent longer than FS_GCS_TIMEOUT (s): the
         failsafe starts; heard again within it: it clears.
         """
-        checked = (self.params["FS_GCS_ENABLE"] > 0) & np.isfinite(self.gcs_seen)
+        vs = self.states
+        checked = (vs.params["FS_GCS_ENABLE"] > 0) & np.isfinite(vs.gcs_seen)
         if not checked.any():
             return
-        silent_s = now - self.gcs_seen
-        timeout_s = self.params["FS_GCS_TIMEOUT"]
-        recovered = checked & self.failsafe_gcs & (silent_s < timeout_s)
+        silent_s = now - vs.gcs_seen
+        timeout_s = vs.params["FS_GCS_TIMEOUT"]
+        recovered = checked & vs.failsafe_gcs & (silent_s < timeout_s)
         for i in np.flatnonzero(recovered):
-            self.failsafe_gcs[i] = False
+            vs.failsafe_gcs[i] = False
             self.text(int(i), SEVERITY_WARNING, "GCS Failsafe Cleared")
-        trigger = checked & ~self.failsafe_gcs & (silent_s > timeout_s)
+        trigger = checked & ~vs.failsafe_gcs & (silent_s > timeout_s)
         for i in np.flatnonzero(trigger):
-            self.failsafe_gcs[i] = True
+            vs.failsafe_gcs[i] = True
             self._failsafe_action(int(i))
 
     def _failsafe_action(self, i: int) -> None:
         """ArduPilot failsafe_gcs_on_event: what FS_GCS_ENABLE asks, or disarm on the ground."""
-        if not self.armed[i]:
+        vs = self.states
+        if not vs.armed[i]:
             self.text(i, SEVERITY_WARNING, "GCS Failsafe")
             return
-        if self.landed_state[i] == _ON_GROUND:
+        if vs.landed_state[i] == _ON_GROUND:
             self._disarm(i)
             self.text(i, SEVERITY_WARNING, "GCS Failsafe - Disarming")
             return
@@ -1102,7 +834,7 @@ class Fleet:
             self.text(i, SEVERITY_WARNING, "GCS Failsafe - Continuing Landing")
             return
         self.text(i, SEVERITY_WARNING, "GCS Failsafe")
-        action = int(self.params["FS_GCS_ENABLE"][i])
+        action = int(vs.params["FS_GCS_ENABLE"][i])
         if action in (4, 5):
             self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
         elif action == 7:
@@ -1110,15 +842,6 @@ class Fleet:
                 self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
         elif not self.set_mode(i, Mode.RTL):
             self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
-
-    def _tick_battery(self, dt: float) -> None:
-        w = self.world.rotor_speed
-        thrust = np.einsum("ij,ij->i", w, w) * self._thrust_coefficient
-        power_w = thrust**1.5 / math.sqrt(2.0 * AIR_DENSITY_KG_M3 * ROTOR_DISC_AREA_M2)
-        self.battery_current_a = AVIONICS_CURRENT_A + power_w / POWER_EFFICIENCY / (
-            BATTERY_NOMINAL_V
-        )
-        self.battery_used_mah += self.battery_current_a * dt / 3.6
 
     # ---- summary ---------------------------------------------------------------------------
     def totals(self) -> dict[str, int]:

@@ -153,12 +153,12 @@ def test_saved_values_are_applied_as_param_set_would_and_later_sets_are_saved(tm
     try:
         fleet = sim.fleet
         assert fleet.sysids == [1, 42]
-        assert fleet.params["SYSID_THISMAV"].tolist() == [1.0, 42.0]
-        assert fleet.params["WPNAV_SPEED"].tolist() == [500.0, 200.0]
+        assert fleet.states.params["SYSID_THISMAV"].tolist() == [1.0, 42.0]
+        assert fleet.states.params["WPNAV_SPEED"].tolist() == [500.0, 200.0]
         assert fleet.speed_limits(1)[0] == pytest.approx(2.0)
         assert sim.world._cascade_groups is not None  # vehicle 2 flies its own limits
-        assert fleet.params["FS_GCS_ENABLE"].tolist() == [0.0, 5.0]
-        assert fleet.params["RTL_ALT"].tolist() == [1500.0, 1500.0]
+        assert fleet.states.params["FS_GCS_ENABLE"].tolist() == [0.0, 5.0]
+        assert fleet.states.params["RTL_ALT"].tolist() == [1500.0, 1500.0]
         warnings = capsys.readouterr().err.splitlines()
         assert len(warnings) == 2
         prefix = f"sitl: warning: {tmp_path / 'vehicle-1.json'}: "

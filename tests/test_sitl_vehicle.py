@@ -15,7 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import autopilot, dynamics
+from sitl import autopilot, dynamics, prearm
 from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
 from sitl.modes import MODES, LandedState, Mode
@@ -138,7 +138,7 @@ class Rig:
         assert self.mode(i, Mode.GUIDED) == M.MAV_RESULT_ACCEPTED
         assert self.command(i, M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
         assert self.command(i, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, alt) == 0
-        self.run_until(lambda: self.fleet.landed_state[i] == LandedState.IN_AIR, 15)
+        self.run_until(lambda: self.fleet.states.landed_state[i] == LandedState.IN_AIR, 15)
 
     def target_enu(self, i: int, enu, vel=(0.0, 0.0, 0.0), mask: int = 0x0DF8) -> None:
         lat, lon, alt = self.ltp.enu_to_geodetic(np.atleast_2d(enu))
@@ -279,10 +279,10 @@ def test_mode_table_arming_and_takeoff_rules():
             assert takeoff == ok, mode
             if ok == M.MAV_RESULT_ACCEPTED:
                 assert rig.command(0, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 3) == 4  # again
-                rig.run_until(lambda: rig.fleet.landed_state[0] == LandedState.IN_AIR, 10)
+                rig.run_until(lambda: rig.fleet.states.landed_state[0] == LandedState.IN_AIR, 10)
                 assert rig.pos(0)[2] == pytest.approx(3.0, abs=0.15)
                 assert rig.command(0, M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
-                rig.run_until(lambda: not rig.fleet.armed[0], 20)
+                rig.run_until(lambda: not rig.fleet.states.armed[0], 20)
             else:
                 assert rig.command(0, arm, 0) == M.MAV_RESULT_ACCEPTED
         assert rig.mode(0, Mode.STABILIZE) == M.MAV_RESULT_ACCEPTED
@@ -296,7 +296,7 @@ def test_a_position_mode_needs_gps_once_armed():
     assert any(
         m.get_type() == "STATUSTEXT" and "requires position" in m.text for _, m in rig.link.received
     )
-    assert rig.fleet.mode[0] == Mode.STABILIZE
+    assert rig.fleet.states.mode[0] == Mode.STABILIZE
 
 
 def test_an_armed_idle_copter_disarms_after_disarm_delay():
@@ -307,9 +307,9 @@ def test_an_armed_idle_copter_disarms_after_disarm_delay():
         rig.command(i, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     t_arm = rig.t
     assert rig.world.motors[0] == Motors.IDLE
-    t = rig.run_until(lambda: not rig.fleet.armed[0], 15)
+    t = rig.run_until(lambda: not rig.fleet.states.armed[0], 15)
     assert t - t_arm == pytest.approx(10.0, abs=0.02)
-    assert rig.fleet.armed[1]  # DISARM_DELAY 0: never
+    assert rig.fleet.states.armed[1]  # DISARM_DELAY 0: never
 
 
 def test_velocity_target_stops_when_not_renewed_within_guid_timeout():
@@ -384,7 +384,7 @@ def test_rtl_climbs_returns_loiters_then_lands_at_home():
     rig.run_until(lambda: rig.pos(0)[0] > 24.9, 15)
     assert rig.command(0, M.MAV_CMD_NAV_RETURN_TO_LAUNCH) == M.MAV_RESULT_ACCEPTED
     trace = []
-    rig.run_until(lambda: trace.append(rig.pos(0)) or not rig.fleet.armed[0], 60)
+    rig.run_until(lambda: trace.append(rig.pos(0)) or not rig.fleet.states.armed[0], 60)
     trace = np.array(trace)
     at_alt = np.argmax(trace[:, 2] > 14.5)
     assert np.abs(trace[:at_alt, 0] - 25.0).max() < 0.5  # climbs before it returns
@@ -413,9 +413,9 @@ def test_stabilize_in_the_air_has_no_pilot_so_it_sinks_and_lands():
     assert rig.mode(0, Mode.STABILIZE) == M.MAV_RESULT_ACCEPTED
     rig.run(2.0)
     assert rig.world.velocity_enu[0, 2] == pytest.approx(-0.5, abs=0.05)
-    rig.run_until(lambda: rig.fleet.landed_state[0] == LandedState.ON_GROUND, 15)
-    assert rig.fleet.armed[0]  # not a landing mode: it disarms after DISARM_DELAY
-    rig.run_until(lambda: not rig.fleet.armed[0], 11)
+    rig.run_until(lambda: rig.fleet.states.landed_state[0] == LandedState.ON_GROUND, 15)
+    assert rig.fleet.states.armed[0]  # not a landing mode: it disarms after DISARM_DELAY
+    rig.run_until(lambda: not rig.fleet.states.armed[0], 11)
 
 
 def test_reposition_and_change_speed():
@@ -423,7 +423,7 @@ def test_reposition_and_change_speed():
     rig.mode(0, Mode.LOITER)
     rig.command(0, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     assert rig.command(0, M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, 5) == 0  # LOITER takes off
-    rig.run_until(lambda: rig.fleet.landed_state[0] == LandedState.IN_AIR, 10)
+    rig.run_until(lambda: rig.fleet.states.landed_state[0] == LandedState.IN_AIR, 10)
     lat, lon, _ = rig.ltp.enu_to_geodetic(np.array([[0.0, 40.0, 0.0]]))
     assert rig.command(0, M.MAV_CMD_DO_CHANGE_SPEED, 1, 2.0) == M.MAV_RESULT_FAILED  # LOITER
     rig.link.received.clear()
@@ -446,7 +446,7 @@ def test_reposition_and_change_speed():
         ),
     )
     assert rig.last(0, "COMMAND_ACK").result == M.MAV_RESULT_ACCEPTED
-    assert rig.fleet.mode[0] == Mode.GUIDED
+    assert rig.fleet.states.mode[0] == Mode.GUIDED
     assert rig.command(0, M.MAV_CMD_DO_CHANGE_SPEED, 1, 2.0) == M.MAV_RESULT_ACCEPTED
     assert rig.command(0, M.MAV_CMD_DO_CHANGE_SPEED, 1, -1.0) == M.MAV_RESULT_DENIED
     top = []
@@ -469,8 +469,8 @@ def test_gcs_failsafe_rtl_counts_only_sysid_mygcs_and_clears():
         rig.run(1.0)
         rig.heartbeat(0, sysid=200)
         rig.heartbeat(1, sysid=200)
-    assert rig.fleet.mode[0] == Mode.RTL and rig.fleet.failsafe_gcs[0]
-    assert rig.fleet.mode[1] == Mode.GUIDED and not rig.fleet.failsafe_gcs[1]
+    assert rig.fleet.states.mode[0] == Mode.RTL and rig.fleet.states.failsafe_gcs[0]
+    assert rig.fleet.states.mode[1] == Mode.GUIDED and not rig.fleet.states.failsafe_gcs[1]
     texts = [
         (r, m.text, m.get_header().seq)
         for r, m in rig.link.received
@@ -479,17 +479,17 @@ def test_gcs_failsafe_rtl_counts_only_sysid_mygcs_and_clears():
     assert (0, "GCS Failsafe") in [(r, t) for r, t, _ in texts]
     hb = rig.last(0, "HEARTBEAT")
     assert hb.system_status == M.MAV_STATE_CRITICAL and hb.custom_mode == Mode.RTL
-    assert rig.fleet.gcs_seen[0] == pytest.approx(t_hb)
+    assert rig.fleet.states.gcs_seen[0] == pytest.approx(t_hb)
     rig.heartbeat(0)
     t_back = rig.t
-    t_clear = rig.run_until(lambda: not rig.fleet.failsafe_gcs[0], 1.0)
+    t_clear = rig.run_until(lambda: not rig.fleet.states.failsafe_gcs[0], 1.0)
     assert t_clear == pytest.approx(next_check(t_back), abs=1e-9)  # the next 3 Hz check
     assert any(
         m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe Cleared"
         for r, m in rig.link.received
         if r == 0
     )
-    assert rig.fleet.mode[0] == Mode.RTL  # the mode is not given back
+    assert rig.fleet.states.mode[0] == Mode.RTL  # the mode is not given back
 
 
 def test_gcs_failsafe_on_the_ground_disarms():
@@ -499,7 +499,7 @@ def test_gcs_failsafe_on_the_ground_disarms():
     rig.heartbeat(0)
     rig.command(0, M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
     rig.run(5.0 + FS_GCS_CHECK_PERIOD_S + TICK_S)
-    assert not rig.fleet.armed[0]
+    assert not rig.fleet.states.armed[0]
     assert any(
         m.get_type() == "STATUSTEXT" and m.text == "GCS Failsafe - Disarming"
         for _, m in rig.link.received
@@ -532,8 +532,8 @@ def silence_until_failsafe(rig: Rig, i: int) -> float:
     """Heartbeats from 255 for 2 s, then none until vehicle i is in its GCS failsafe:
     returns the time of the last heartbeat."""
     rig.run(2.0, lambda: rig.heartbeat(i) if round(rig.t / TICK_S) % 50 == 0 else None)
-    t_last = float(rig.fleet.gcs_seen[i])
-    rig.run_until(lambda: rig.fleet.failsafe_gcs[i], 10.0)
+    t_last = float(rig.fleet.states.gcs_seen[i])
+    rig.run_until(lambda: rig.fleet.states.failsafe_gcs[i], 10.0)
     return t_last
 
 
@@ -550,8 +550,8 @@ def test_a_disarmed_vehicle_in_gcs_failsafe_refuses_to_arm_until_its_gcs_is_back
     assert rig.t == pytest.approx(next_check(t_last + timeout), abs=1e-6)
     assert rig.t - t_last > timeout
     assert [t for k, t, *_ in replies(rig, 0) if k == "STATUSTEXT"] == ["GCS Failsafe"]
-    assert not fleet.failsafe_gcs[1] and not fleet.armed.any()
-    assert fleet.prearm_ok().tolist() == [False, True]
+    assert not fleet.states.failsafe_gcs[1] and not fleet.states.armed.any()
+    assert prearm.ok(fleet.states).tolist() == [False, True]
     st0, st1 = sys_status(rig, 0), sys_status(rig, 1)
     for status in (st0, st1):
         assert status.onboard_control_sensors_present & PREARM
@@ -567,7 +567,7 @@ def test_a_disarmed_vehicle_in_gcs_failsafe_refuses_to_arm_until_its_gcs_is_back
     assert rig.command(1, ARM, 1) == M.MAV_RESULT_ACCEPTED  # the other one arms
     rig.link.received.clear()
     rig.run(20.0)
-    assert fleet.failsafe_gcs[0] and not fleet.armed[0]
+    assert fleet.states.failsafe_gcs[0] and not fleet.states.armed[0]
     assert not [m for r, m in rig.link.received if r == 0 and m.get_type() == "STATUSTEXT"]
     # Its GCS is back just after a 3 Hz check: until the next one, arming is still refused.
     slot = math.floor(rig.t / FS_GCS_CHECK_PERIOD_S + 1e-9)
@@ -577,11 +577,11 @@ def test_a_disarmed_vehicle_in_gcs_failsafe_refuses_to_arm_until_its_gcs_is_back
     assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
     assert ("STATUSTEXT", "Arm: GCS failsafe on", M.MAV_SEVERITY_CRITICAL) in replies(rig, 0)
     rig.link.received.clear()
-    t_clear = rig.run_until(lambda: not fleet.failsafe_gcs[0], 1.0)
+    t_clear = rig.run_until(lambda: not fleet.states.failsafe_gcs[0], 1.0)
     assert t_clear == pytest.approx(next_check(t_back), abs=1e-6)
     assert FS_GCS_CHECK_PERIOD_S - TICK_S < t_clear - t_back <= FS_GCS_CHECK_PERIOD_S + TICK_S
     assert ("STATUSTEXT", "GCS Failsafe Cleared", M.MAV_SEVERITY_WARNING) in replies(rig, 0)
-    assert fleet.prearm_ok()[0]
+    assert prearm.ok(fleet.states)[0]
     assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
     assert replies(rig, 0) == [
         ("STATUSTEXT", "Arming motors", M.MAV_SEVERITY_INFO),
@@ -595,11 +595,12 @@ def test_a_forced_arm_skips_the_gcs_failsafe_check_and_does_not_clear_it():
     rig.mode(0, Mode.GUIDED)
     silence_until_failsafe(rig, 0)
     assert rig.command(0, ARM, 1, 2989) == M.MAV_RESULT_ACCEPTED
-    assert rig.fleet.armed[0] and rig.fleet.failsafe_gcs[0]  # arming does not clear it
-    assert rig.fleet.prearm_ok()[0]  # ArduCopter stops the pre-arm checks once armed
+    states = rig.fleet.states
+    assert states.armed[0] and states.failsafe_gcs[0]  # arming does not clear it
+    assert prearm.ok(rig.fleet.states)[0]  # ArduCopter stops the pre-arm checks once armed
     assert sys_status(rig, 0).onboard_control_sensors_health & PREARM
     assert rig.command(0, ARM, 0) == M.MAV_RESULT_ACCEPTED
-    assert not rig.fleet.prearm_ok()[0]
+    assert not prearm.ok(rig.fleet.states)[0]
 
 
 def test_a_gcs_failsafe_stays_on_while_fs_gcs_enable_is_0_as_arducopter():
@@ -608,11 +609,11 @@ def test_a_gcs_failsafe_stays_on_while_fs_gcs_enable_is_0_as_arducopter():
     silence_until_failsafe(rig, 0)
     rig.param(0, "FS_GCS_ENABLE", 0)  # failsafe_gcs_check returns early: nothing clears it
     rig.run(2.0, lambda: rig.heartbeat(0))
-    assert rig.fleet.failsafe_gcs[0]
+    assert rig.fleet.states.failsafe_gcs[0]
     assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
     rig.param(0, "FS_GCS_ENABLE", 5)
     t_on = rig.t
-    t_clear = rig.run_until(lambda: not rig.fleet.failsafe_gcs[0], 1.0)
+    t_clear = rig.run_until(lambda: not rig.fleet.states.failsafe_gcs[0], 1.0)
     assert t_clear - t_on <= FS_GCS_CHECK_PERIOD_S + TICK_S
     assert rig.command(0, ARM, 1) == M.MAV_RESULT_ACCEPTED
 
@@ -624,7 +625,7 @@ def test_batt_arm_volt_above_the_battery_refuses_arming_until_it_is_lowered():
     assert volts == pytest.approx(12.594, abs=0.002)  # full 3S at the avionics' 0.3 A
     assert rig.param(0, "BATT_ARM_VOLT", -1.0) == 0.0  # refused: below 0
     assert rig.param(0, "BATT_ARM_VOLT", 14.0) == 14.0
-    assert rig.fleet.prearm_ok().tolist() == [False, True]
+    assert prearm.ok(rig.fleet.states).tolist() == [False, True]
     assert not sys_status(rig, 0).onboard_control_sensors_health & PREARM
     assert rig.command(0, ARM, 1) == M.MAV_RESULT_FAILED
     assert replies(rig, 0) == [
@@ -672,7 +673,7 @@ def test_sys_status_prearm_bit_per_vehicle():
         assert status.onboard_control_sensors_enabled & PREARM == PREARM
         health[i] = bool(status.onboard_control_sensors_health & PREARM)
     assert health == {0: True, 1: False, 2: False, 3: True}
-    assert rig.fleet.prearm_ok().tolist() == [True, False, False, True]
+    assert prearm.ok(rig.fleet.states).tolist() == [True, False, False, True]
 
 
 # ---- parameters -------------------------------------------------------------------------
@@ -707,9 +708,9 @@ def test_ardupilot_4_7_parameter_names_are_aliases_of_the_old_ones():
     assert saved == [(1, "SYSID_MYGCS", 250.0), (1, "SYSID_THISMAV", 42.0)]
     # The failsafe now listens to system 250, not 255.
     rig.heartbeat(1, sysid=255)
-    assert not np.isfinite(rig.fleet.gcs_seen[1])
+    assert not np.isfinite(rig.fleet.states.gcs_seen[1])
     rig.heartbeat(1, sysid=250)
-    assert rig.fleet.gcs_seen[1] == pytest.approx(rig.t)
+    assert rig.fleet.states.gcs_seen[1] == pytest.approx(rig.t)
     # The list keeps the old names only.
     rig.link.received.clear()
     rig.send(1, rig.enc.param_request_list_encode(2, 1))
@@ -762,8 +763,8 @@ def test_battery_drains_with_thrust():
     rig = Rig(2)
     rig.take_off(0, 5.0)
     rig.run(20.0)
-    used_flying, used_idle = rig.fleet.battery_used_mah
-    assert rig.fleet.battery_current_a[0] == pytest.approx(8.3, abs=1.0)  # hover
+    used_flying, used_idle = rig.fleet.states.battery_used_mah
+    assert rig.fleet.states.battery_current_a[0] == pytest.approx(8.3, abs=1.0)  # hover
     assert used_flying > 15 * used_idle
     st_fly = [m for r, m in rig.link.received if r == 0 and m.get_type() == "SYS_STATUS"][-1]
     st_idle = [m for r, m in rig.link.received if r == 1 and m.get_type() == "SYS_STATUS"][-1]
