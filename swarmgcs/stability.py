@@ -39,6 +39,7 @@ through the same point-mass PD, exactly discretised, to check the verdicts.
 
 from __future__ import annotations
 
+import functools
 import math
 import warnings
 from collections.abc import Callable
@@ -126,16 +127,22 @@ class StabilityResult:
         return math.exp(-math.pi * z / math.sqrt(1.0 - z * z))
 
 
+@functools.lru_cache(maxsize=1024)
 def discretise_pd(kp: float, kd: float, T: float) -> tuple[np.ndarray, np.ndarray]:
     """(Phi (2, 2), Gamma (2, 2)): exact ZOH discretisation over T s of the position PD.
 
     State (p m, v m/s), held input (p_d m, v_d m/s): x_{k+1} = Phi x_k + Gamma w_k.
+    Cached (read-only arrays): the searches for a stable gain keep T and the PD fixed and
+    would otherwise repeat the same matrix exponential hundreds of times.
     """
     m = np.zeros((4, 4))
     m[0, 1] = 1.0
     m[1, :] = [-kp, -kd, kp, kd]
     e = expm(m * T)
-    return e[:2, :2], e[:2, 2:]
+    phi, gamma = e[:2, :2].copy(), e[:2, 2:].copy()
+    phi.flags.writeable = False
+    gamma.flags.writeable = False
+    return phi, gamma
 
 
 def mode_matrix(
