@@ -226,6 +226,9 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         origin=origin,
         clock=clock,
         system_id=m.swarm.gcs_system_id,
+        command_timeout=m.link.timeout,
+        command_retries=m.link.retries,
+        command_budget=m.link.budget,
         stream_rates={
             "GLOBAL_POSITION_INT": 1.0 / m.law.T * 2,
             "SYS_STATUS": 1.0,
@@ -239,6 +242,9 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         ids = await _wait_ready(gcs, expected)
         if not ids:
             raise FlyError(f"no vehicle answered on {urls}")
+        need = m.swarm.min_vehicles
+        if need is not None and len(ids) < need:
+            raise FlyError(f"{len(ids)} vehicles ready, [swarm] min_vehicles is {need}")
         if sitl is None:
             for warning in mission_mod.check_feasible(m, len(ids)):
                 print(f"{PROG}: warning: {warning}", file=sys.stderr)

@@ -41,6 +41,21 @@ class Swarm:
     origin: tuple[float, float, float] | None = None
     """(lat deg, lon deg, alt m AMSL) of the local ENU origin; default: the SITL home,
     or the first vehicle's home position."""
+    min_vehicles: int | None = field(default=None, metadata={"min": 1})
+    """The fewest vehicles the mission flies on with when some do not answer a command
+    (mode, arming, take-off); default: all of them."""
+
+
+@dataclass(frozen=True)
+class LinkSettings:
+    """[link]: how commands are resent over a lossy radio (mission seconds)."""
+
+    timeout: float = field(default=1.0, metadata={"positive": True})
+    """s: the first wait for a command's answer, until a round trip has been measured."""
+    retries: int = field(default=10, metadata={"min": 0})
+    """Resends of a command (or parameter exchange) before its vehicle is reported."""
+    budget: float = field(default=20.0, metadata={"positive": True})
+    """s: the most time one command may take in all (resends back off 1.5x up to 3 s)."""
 
 
 @dataclass(frozen=True)
@@ -212,6 +227,7 @@ class Mission:
     swarm: Swarm
     sitl: Sitl
     control: Control
+    link: LinkSettings
     stages: tuple[Stage, ...]
     safety: Safety
 
@@ -229,7 +245,7 @@ def load(path: str | Path) -> Mission:
     path = Path(path)
     doc = Document(path, error=MissionError)
     data: dict[str, Any] = doc.data
-    known = {"name", "swarm", "sitl", "control", "stage", "safety"}
+    known = {"name", "swarm", "sitl", "control", "link", "stage", "safety"}
     for key in data:
         if key not in known:
             raise doc.error(key, f"unknown key (known: {', '.join(sorted(known))})")
@@ -237,7 +253,14 @@ def load(path: str | Path) -> Mission:
     if not isinstance(name, str):
         raise doc.error("name", "must be a string")
     sections = {}
-    for key, cls in (("swarm", Swarm), ("sitl", Sitl), ("control", Control), ("safety", Safety)):
+    sections_of = (
+        ("swarm", Swarm),
+        ("sitl", Sitl),
+        ("control", Control),
+        ("link", LinkSettings),
+        ("safety", Safety),
+    )
+    for key, cls in sections_of:
         table = data.get(key, {})
         if not isinstance(table, dict):
             raise doc.error(key, "must be a table")

@@ -33,8 +33,8 @@ from swarmgcs import assignment, control, formations
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
-from swarmgcs.link.commands import REASON_SEVERITY, CommandError
-from swarmgcs.link.fleet import FleetError, error_reason
+from swarmgcs.link.commands import REASON_SEVERITY, CommandError, MavResult
+from swarmgcs.link.fleet import FleetError, FleetResult, error_reason
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.modes import ModeIntent
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
@@ -155,7 +155,10 @@ class Runner:
         self.status.vehicles = len(self.sysids)
         self.rows = self.gcs.table.rows_of(self.sysids)
         self.landed_ids: set[int] = set()
-        """Vehicles the operator took out of the mission (landed or RTL on request)."""
+        """Vehicles out of the mission: taken out by the operator (landed, RTL, disarmed)
+        or dropped because they did not answer a command (``dropped``)."""
+        self.dropped: dict[int, str] = {}
+        """Vehicle id -> why it was left out of the mission (a command it never did)."""
         self._ids_set = set(self.sysids)
         self._texts_seen = 0
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
@@ -285,6 +288,7 @@ class Runner:
             "overruns": self.status.overruns,
             "period_s": self.law.T,
             "stages": [r.as_dict() for r in self.results],
+            "dropped": {str(s): why for s, why in sorted(self.dropped.items())},
         }
 
     def _landed_count(self) -> int:
@@ -370,18 +374,20 @@ class Runner:
         fleet = self.gcs.fleet
         ids = list(self.sysids)
         await self._set_gcs_failsafe(ids)
-        await fleet.set_mode(ModeIntent.GUIDED, ids)
+        ids = await self._fly_on_without(
+            await fleet.set_mode(ModeIntent.GUIDED, ids, check=False), "GUIDED"
+        )
         self.emit("guided", f"{len(ids)} vehicles in GUIDED")
-        await self._arm(ids)
+        ids = await self._fly_on_without(await self._arm(ids), "arming")
         self.emit("armed", f"{len(ids)} vehicles armed")
-        await fleet.takeoff(stage.altitude, ids)
+        ids = await self._fly_on_without(await self._take_off(ids, stage.altitude), "take-off")
         self.emit("takeoff", f"taking off to {stage.altitude:g} m")
         climb_start = self.now()  # settle counts the climb, not the command exchange
         pacer = self.clock.pacer(self.law.T)
         while True:
             await self._handle_requests()
             z = self.positions()[:, 2]
-            up = np.abs(z - stage.altitude) < TAKEOFF_BAND_M
+            up = (np.abs(z - stage.altitude) < TAKEOFF_BAND_M) | ~self.in_mission()
             self._record_tick(self.positions(), None)
             if up.all():
                 res.completed = True
@@ -396,10 +402,11 @@ class Runner:
         self.hold_all()
         return res
 
-    async def _arm(self, ids: list[int]) -> None:
+    async def _arm(self, ids: list[int]) -> FleetResult:
         """Arm every vehicle once it is ready (it has heard us, its pre-arm checks pass);
         refusals are retried while they may clear and shown as they come, grouped by the
-        vehicles' own reasons. Raises FleetError naming each reason if some never arm."""
+        vehicles' own reasons. Returns every vehicle's outcome (those that never armed are
+        named with their reasons in an ``arm_failed`` event)."""
         refused: dict[int, str] = {}
 
         def on_refused(sysid: int, exc: CommandError) -> None:
@@ -429,7 +436,85 @@ class Runner:
                 "arming failed: " + grouped_lines(res.reasons()),
                 reasons=res.reasons(),
             )
+        return res
+
+    async def _take_off(self, ids: list[int], altitude: float) -> FleetResult:
+        """NAV_TAKEOFF to every vehicle. One refused with FAILED may have disarmed while
+        others were still arming (ArduCopter disarms after DISARM_DELAY, 10 s, on the
+        ground): it is armed again and asked once more."""
+        fleet = self.gcs.fleet
+        res = await fleet.takeoff(altitude, ids, check=False)
+        again = [
+            s
+            for s, e in res.errors.items()
+            if isinstance(e, CommandError) and e.result is MavResult.FAILED
+        ]
+        if not again:
+            return res
+        self.emit("rearm", f"take-off refused by {compact_ids(again)}: arming again", sysids=again)
+        armed = await fleet.arm(again, check=False)
+        retry = await fleet.takeoff(altitude, armed.succeeded, check=False)
+        errors = {s: e for s, e in res.errors.items() if s not in retry.returned}
+        errors.update(armed.errors)
+        errors.update(retry.errors)
+        return FleetResult(res.operation, {**res.returned, **retry.returned}, errors)
+
+    async def _fly_on_without(self, res: FleetResult, what: str) -> list[int]:
+        """The vehicles that did ``what``; those that did not are named with their reasons
+        and left out of the mission (landed if they are up, disarmed if not), and the
+        mission flies on without them while at least ``[swarm] min_vehicles`` remain and
+        ``[safety] on_lost`` is ``continue``. Otherwise raises FleetError: one silent
+        vehicle never ends the swarm's mission unless the mission says so."""
+        if not res.failed:
+            return res.succeeded
+        reasons = res.reasons()
+        left = len(self.sysids) - len(self.landed_ids) - len(res.failed)
+        need = self.mission.swarm.min_vehicles or len(self.sysids)
+        policy = self.mission.safety.on_lost
+        if left < need or policy != "continue":
+            why = (
+                f"[safety] on_lost = {policy!r}"
+                if policy != "continue"
+                else f"{left} would be left, [swarm] min_vehicles is {need}"
+            )
+            self.emit(
+                "vehicles_failed",
+                f"{what} failed: {grouped_lines(reasons)}; {why}: the mission ends",
+                reasons=reasons,
+            )
             raise FleetError(res)
+        self.dropped.update(reasons)
+        self.landed_ids.update(res.failed)
+        self.emit(
+            "vehicles_dropped",
+            f"{what} failed: {grouped_lines(reasons)}; flying on with the other {left} "
+            f"(at least {need} needed)",
+            reasons=reasons,
+        )
+        await self._make_safe(res.failed)
+        return res.succeeded
+
+    async def _make_safe(self, ids: list[int]) -> None:
+        """Vehicles left out of the mission: land those in the air, disarm those on the
+        ground (best effort: they may not answer; the outcome is logged)."""
+        t = self.gcs.table
+        rows = t.rows_of(ids)
+        up = np.asarray(t.alt_rel[rows] > TAKEOFF_BAND_M) & np.asarray(t.armed[rows])
+        air = [s for s, u in zip(ids, up.tolist(), strict=True) if u]
+        ground = [s for s, u in zip(ids, up.tolist(), strict=True) if not u]
+        self.gcs.stop_setpoints(ids)
+        for verb, group, op in (
+            ("land", air, self.gcs.fleet.land),
+            ("disarm", ground, self.gcs.fleet.disarm),
+        ):
+            if group:
+                r = await op(group, check=False)
+                self.emit(
+                    "make_safe",
+                    f"{verb} {compact_ids(group)} (left out): ok {compact_ids(r.succeeded)}"
+                    + (f", failed {grouped_lines(r.reasons())}" if r.failed else ""),
+                    sysids=group,
+                )
 
     async def _check_gcs_sysid(self, ids: list[int], names: tuple[str, ...]) -> None:
         """A GCS failsafe that counts only heartbeats from one system id (ArduPilot's

@@ -122,6 +122,8 @@ class FakeVehicle:
         self._next_hb = 0.0
         self.refuse: dict[int, int] = {}
         self.ignore: set[int] = set()
+        self.drop_acks: dict[int, int] = {}
+        """Command -> how many of its next ACKs are lost (the command itself still runs)."""
         self.commands: Counter[int] = Counter()
         self.command_log: list[tuple[int, int, tuple[float, ...]]] = []  # cmd, confirmation, p
         self.setpoints: list[Setpoint] = []
@@ -313,6 +315,9 @@ class FakeVehicle:
             self._ack(cmd, self.refuse[cmd], m.get_srcSystem())
             return
         result = self._execute(cmd, p)
+        if self.drop_acks.get(cmd, 0) > 0:
+            self.drop_acks[cmd] -= 1
+            return
         self._ack(cmd, result, m.get_srcSystem())
 
     def _execute(self, cmd: int, p: tuple[float, ...]) -> int:
@@ -351,7 +356,7 @@ class FakeVehicle:
             self.armed = False
             return R.MAV_RESULT_ACCEPTED
         if cmd == R.MAV_CMD_NAV_TAKEOFF:
-            if not self.armed:
+            if not self.armed or self.target is not None:  # ArduCopter: FAILED when flying
                 return R.MAV_RESULT_FAILED
             if self.px4:
                 alt = p[6] - self.home[2]

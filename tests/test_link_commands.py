@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 from types import SimpleNamespace
 
 import pytest
@@ -148,3 +149,128 @@ def test_param_value_encodings():
     assert decode_param_value(0.25, mav.MAV_PARAM_TYPE_REAL32, bytewise=True) == 0.25
     neg = encode_param_value(-5, mav.MAV_PARAM_TYPE_INT16, bytewise=True)
     assert decode_param_value(neg, mav.MAV_PARAM_TYPE_INT16, bytewise=True) == -5
+
+
+# ------------------------------------------------------------------ commands under loss
+def test_a_lost_ack_is_made_good_by_the_vehicles_state():
+    """The ACK never comes, but the state (HEARTBEAT mode, armed bit, the climb) shows
+    the command took: it is Confirmed after the state shows it, not timed out."""
+    from swarmgcs.link.commands import Confirmed
+
+    async def main():
+        ex = Expectations()
+        loop = asyncio.get_running_loop()
+        t0 = loop.time()
+        state = {"climbing": False}
+        sent = []
+
+        def send(attempt):  # the vehicle takes the first copy; every ACK is lost
+            sent.append(attempt)
+            if attempt == 0:
+                loop.call_later(0.3, lambda: state.update(climbing=True))
+
+        got = await run_command(ex, send, 5, TAKEOFF, timeout=1.0, retries=5, clock=loop.time,
+                                done=lambda: state["climbing"], poll=0.02)
+        assert isinstance(got, Confirmed) and got.result is None and got.sysid == 5
+        assert sent == [0] and 0.3 <= loop.time() - t0 < 0.45
+
+    run(main())
+
+
+def test_a_resent_copy_refused_because_the_first_worked_counts_as_done():
+    """ArduPilot answers a take-off while already flying with FAILED: when the first copy's
+    ACK was lost and the re-sent copy is refused while the vehicle climbs, it is done."""
+    from swarmgcs.link.commands import Confirmed
+
+    async def main():
+        ex = Expectations()
+        loop = asyncio.get_running_loop()
+        state = {"climbing": False}
+
+        def send(attempt):
+            if attempt == 0:  # taken, ACK lost; the climb is reported a moment later
+                loop.call_later(0.12, lambda: state.update(climbing=True))
+            else:  # the copy is refused at once, before the next position report
+                loop.call_later(0.01, ex.fulfil, ("ack", 2, TAKEOFF), ack(MavResult.FAILED))
+                loop.call_later(0.005, lambda: state.update(climbing=True))
+
+        got = await run_command(ex, send, 2, TAKEOFF, timeout=0.1, retries=5, clock=loop.time,
+                                done=lambda: state["climbing"], poll=0.5)
+        assert isinstance(got, Confirmed) and got.result is MavResult.FAILED
+
+    run(main())
+
+
+def test_a_refusal_without_the_state_is_still_an_error():
+    async def main():
+        ex = Expectations()
+        loop = asyncio.get_running_loop()
+
+        def send(attempt):
+            loop.call_later(0.01, ex.fulfil, ("ack", 3, TAKEOFF), ack(MavResult.DENIED))
+
+        with pytest.raises(CommandError) as err:
+            await run_command(ex, send, 3, TAKEOFF, timeout=0.2, retries=5, clock=loop.time,
+                              done=lambda: False)
+        assert err.value.result is MavResult.DENIED
+
+    run(main())
+
+
+def test_resends_back_off_fill_confirmation_and_stop_at_the_budget():
+    async def main():
+        ex = Expectations()
+        loop = asyncio.get_running_loop()
+        times: list[tuple[int, float]] = []
+        t0 = loop.time()
+
+        def send(attempt):
+            times.append((attempt, loop.time() - t0))
+
+        with pytest.raises(CommandTimeout) as err:
+            await run_command(ex, send, 4, TAKEOFF, timeout=0.1, retries=50, clock=loop.time,
+                              backoff=2.0, max_timeout=0.4, budget=1.3)
+        gaps = [b[1] - a[1] for a, b in itertools.pairwise(times)]
+        assert [a for a, _ in times] == list(range(len(times)))  # confirmation 0, 1, 2, ...
+        # 0.1, 0.2, 0.4, then capped at 0.4 until the 1.3 s budget is spent
+        assert gaps[:3] == pytest.approx([0.1, 0.2, 0.4], abs=0.04)
+        assert all(g == pytest.approx(0.4, abs=0.04) for g in gaps[3:])
+        assert len(times) == 5 and 1.25 <= loop.time() - t0 < 1.45
+        assert err.value.attempts == 5 and "in 1.3 s" in str(err.value)
+
+    run(main())
+
+
+def test_the_round_trip_sets_the_wait_and_only_first_answers_are_measured():
+    from swarmgcs.link.commands import RoundTrip
+
+    rtt = RoundTrip()
+    assert rtt.timeout(1.0, 0.2, 3.0) == 1.0  # nothing measured: the default
+    for x in (0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1, 0.1):
+        rtt.add(x)
+    assert rtt.srtt == pytest.approx(0.1) and rtt.timeout(1.0, 0.2, 3.0) == 0.2  # the floor
+    for _ in range(60):
+        rtt.add(1.0)
+    assert rtt.timeout(1.0, 0.2, 3.0) == pytest.approx(1.0, abs=0.05)
+    rtt.add(10.0)
+    assert rtt.timeout(1.0, 0.2, 3.0) == 3.0  # ceiling
+
+    async def main():
+        ex = Expectations()
+        loop = asyncio.get_running_loop()
+        rt = RoundTrip()
+
+        def send(attempt):
+            if attempt == 1:  # the first copy lost: this answer is not a round-trip sample
+                loop.call_later(0.05, ex.fulfil, ("ack", 1, TAKEOFF), ack(0))
+
+        await run_command(ex, send, 1, TAKEOFF, timeout=0.1, retries=3, clock=loop.time, rtt=rt)
+        assert rt.samples == 0
+
+        def send2(attempt):
+            loop.call_later(0.05, ex.fulfil, ("ack", 1, TAKEOFF), ack(0))
+
+        await run_command(ex, send2, 1, TAKEOFF, timeout=0.1, retries=3, clock=loop.time, rtt=rt)
+        assert rt.samples == 1 and rt.srtt == pytest.approx(0.05, abs=0.02)
+
+    run(main())

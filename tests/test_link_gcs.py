@@ -32,6 +32,7 @@ from swarmgcs.link import (
     UnknownVehicleError,
 )
 from swarmgcs.link.autopilots import PX4
+from swarmgcs.link.commands import Confirmed
 
 pytestmark = pytest.mark.slow  # fake vehicles over real UDP, in real time
 
@@ -202,6 +203,37 @@ async def _refused_and_unanswered() -> None:
 
 def test_refused_command_raises_typed_error_and_unanswered_times_out():
     run(_refused_and_unanswered())
+
+
+async def _lost_acks() -> None:
+    fleet = FakeFleet.make(2)
+    ports = await fleet.serve_each()
+    v1, v2 = fleet.vehicles
+    # vehicle 1: the ACKs of its mode change, arming and take-off are all lost
+    for cmd in (mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_COMPONENT_ARM_DISARM):
+        v1.drop_acks[cmd] = 99
+    v1.drop_acks[mav.MAV_CMD_NAV_TAKEOFF] = 99
+    # vehicle 2: the take-off ACK is lost; the resend is refused (FAILED: already flying)
+    v2.drop_acks[mav.MAV_CMD_NAV_TAKEOFF] = 1
+    async with fleet, GroundStation(udpout_urls(ports), origin=ORIGIN) as gcs:
+        await gcs.wait_ready(count=2, timeout=5)
+        mode = await gcs.fleet.set_mode("GUIDED")
+        assert set(mode.returned.values()) == {CopterMode.GUIDED}
+        await gcs.fleet.arm()
+        res = await gcs.fleet.takeoff(5.0)
+        assert res.ok and v1.armed and v2.armed
+        assert isinstance(res[1], Confirmed) and res[1].result is None  # seen climbing
+        # seen climbing before a resend, or the resend refused while it climbs (that order
+        # is pinned down in tests/test_link_commands.py)
+        assert isinstance(res[2], Confirmed) and res[2].result in (None, MavResult.FAILED)
+        confirmations = [c for cmd, c, _ in v2.command_log if cmd == mav.MAV_CMD_NAV_TAKEOFF]
+        assert confirmations in ([0], [0, 1])  # a resend carries confirmation 1
+        assert v1.commands[mav.MAV_CMD_NAV_TAKEOFF] <= 2  # not resent once it climbed
+        assert await gcs.wait_until(lambda: v1.z > 4.5 and v2.z > 4.5, 10.0)
+
+
+def test_commands_whose_acks_are_lost_are_done_by_the_vehicles_state():
+    run(_lost_acks())
 
 
 async def _fleet_partial_failure() -> None:

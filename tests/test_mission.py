@@ -129,6 +129,7 @@ def test_docs_name_every_mission_key():
         mission.Swarm,
         mission.Sitl,
         mission.Control,
+        mission.LinkSettings,
         mission.Safety,
         mission.TakeoffStage,
         mission.FormationStage,

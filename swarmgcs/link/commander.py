@@ -22,11 +22,14 @@ from swarmgcs.clock import MissionClock
 from .autopilots import AutopilotFamily, TakeoffError, family_of
 from .codec import MAVLinkMessage
 from .commands import (
+    MIN_WAIT_S,
     CommandError,
+    Confirmed,
     Expectations,
     LinkError,
     MavResult,
     ParamError,
+    RoundTrip,
     UnknownVehicleError,
     decode_param_value,
     encode_param_value,
@@ -70,6 +73,7 @@ class Commander:
         """Outstanding answers: ("ack", sysid, command) and ("param", sysid, name)."""
         self._param_types: dict[tuple[int, str], int] = {}
         """(sysid, name) -> MAV_PARAM_TYPE the vehicle reported."""
+        self._rtt: dict[int, RoundTrip] = {}
         self._texts_since = texts_since
         self._heard_us = heard_us
 
@@ -81,6 +85,44 @@ class Commander:
     def on_param_value(self, sysid: int, m: MAVLinkMessage) -> None:
         self._param_types[(sysid, m.param_id)] = m.param_type
         self.expectations.fulfil(("param", sysid, m.param_id), m)
+
+    def round_trip(self, sysid: int) -> RoundTrip:
+        """The command round trip measured on this vehicle's link."""
+        rtt = self._rtt.get(sysid)
+        if rtt is None:
+            rtt = self._rtt[sysid] = RoundTrip()
+        return rtt
+
+    # ------------------------------------------------------------- done by state
+    # Each predicate counts only what the vehicle reported after it was made (just before
+    # the command's first copy went out): a HEARTBEAT from before says nothing about it.
+    def _in_mode(self, sysid: int, *modes: object) -> Callable[[], bool]:
+        """A HEARTBEAT since now shows one of ``modes``."""
+        r, st, since = self._row(sysid), self.table.store, self.clock.now()
+        # st[...] is looked up at each call: the table may grow meanwhile
+        return lambda: st["last_heartbeat"][r] > since and any(st["mode"][r] is m for m in modes)
+
+    def _armed_is(self, sysid: int, armed: bool) -> Callable[[], bool]:
+        """A HEARTBEAT since now shows the vehicle armed (or disarmed)."""
+        r, st, since = self._row(sysid), self.table.store, self.clock.now()
+        return lambda: st["last_heartbeat"][r] > since and bool(st["armed"][r]) is armed
+
+    def _climbing(self, sysid: int, altitude: float) -> Callable[[], bool]:
+        """Armed, and a position since now shows it climbing or in the air: up a metre (or
+        half the take-off altitude) or rising faster than 0.3 m/s."""
+        r, st, since = self._row(sysid), self.table.store, self.clock.now()
+        up = min(1.0, 0.5 * altitude)
+        return lambda: (
+            bool(st["armed"][r])
+            and st["last_position"][r] > since
+            and (st["alt_rel"][r] >= up or st["velocities_enu"][r, 2] > 0.3)
+        )
+
+    def _row(self, sysid: int) -> int:
+        row = self.table.rows.get(sysid)
+        if row is None:
+            raise UnknownVehicleError(sysid)
+        return row
 
     def _route(self, sysid: int) -> Peer:
         peer = self.routes.get(sysid)
@@ -107,9 +149,14 @@ class Commander:
         *,
         timeout: float | None = None,
         retries: int | None = None,
-    ) -> MAVLinkMessage:
-        """COMMAND_LONG with acknowledgement; returns the ACCEPTED COMMAND_ACK.
+        done: Callable[[], bool] | None = None,
+    ) -> MAVLinkMessage | Confirmed:
+        """COMMAND_LONG with acknowledgement; returns the ACCEPTED COMMAND_ACK, or
+        ``Confirmed`` when ``done()`` (the vehicle's state) shows the command took effect
+        although its ACK was lost or a late copy was refused.
 
+        Resent with backoff for up to ``command_retries`` resends and ``command_budget``
+        seconds, each attempt waiting for what the vehicle's link has measured.
         Raises CommandError (carrying MAV_RESULT), CommandTimeout, UnknownVehicleError."""
         self._route(sysid)
         compid = int(self.table.compid[self.table.row_of(sysid)])
@@ -131,6 +178,11 @@ class Commander:
                 timeout=self.config.command_timeout if timeout is None else timeout,
                 retries=self.config.command_retries if retries is None else retries,
                 clock=self.clock,
+                backoff=self.config.command_backoff,
+                max_timeout=self.config.command_max_timeout,
+                budget=self.config.command_budget,
+                rtt=self.round_trip(sysid),
+                done=done,
             )
         except CommandError as exc:
             # a refusal that has a reason: wait a moment for its words (UNSUPPORTED has none)
@@ -166,7 +218,12 @@ class Commander:
             self.setpoints.stop([sysid])
         elif family.guided_preroll_s > 0:
             await self._guided_preroll(sysid, family)
-        await self.command_long(sysid, mav.MAV_CMD_DO_SET_MODE, *family.mode_command_params(target))
+        await self.command_long(
+            sysid,
+            mav.MAV_CMD_DO_SET_MODE,
+            *family.mode_command_params(target),
+            done=self._in_mode(sysid, target),
+        )
         return target  # type: ignore[return-value]
 
     async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
@@ -178,9 +235,11 @@ class Commander:
         self.setpoints.hold([sysid])
         await self.clock.sleep(family.guided_preroll_s)
 
-    async def arm(self, sysid: int) -> MAVLinkMessage:
+    async def arm(self, sysid: int) -> MAVLinkMessage | Confirmed:
         """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""
-        return await self.command_long(sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        return await self.command_long(
+            sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, done=self._armed_is(sysid, True)
+        )
 
     async def arm_when_ready(
         self,
@@ -218,13 +277,17 @@ class Commander:
                     raise
             await self.clock.sleep(cfg.arm_retry_period)
 
-    async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage:
+    async def disarm(self, sysid: int, *, force: bool = False) -> MAVLinkMessage | Confirmed:
         """Disarm; ``force`` disarms even in flight (ArduPilot and PX4 magic 21196)."""
         return await self.command_long(
-            sysid, mav.MAV_CMD_COMPONENT_ARM_DISARM, 0.0, FORCE_DISARM_MAGIC if force else 0.0
+            sysid,
+            mav.MAV_CMD_COMPONENT_ARM_DISARM,
+            0.0,
+            FORCE_DISARM_MAGIC if force else 0.0,
+            done=self._armed_is(sysid, False),
         )
 
-    async def takeoff(self, sysid: int, altitude: float) -> MAVLinkMessage:
+    async def takeoff(self, sysid: int, altitude: float) -> MAVLinkMessage | Confirmed:
         """Take off to ``altitude`` metres above home (MAV_CMD_NAV_TAKEOFF), in the
         family's terms (ArduPilot: param7 above home; PX4: above mean sea level, so it
         needs a position first)."""
@@ -234,13 +297,18 @@ class Commander:
             params = self.family(sysid).takeoff_params(altitude, t.alt_msl[r] - t.alt_rel[r])
         except TakeoffError as exc:
             raise LinkError(f"vehicle {sysid}: {exc}") from None
-        return await self.command_long(sysid, mav.MAV_CMD_NAV_TAKEOFF, *params)
+        return await self.command_long(
+            sysid, mav.MAV_CMD_NAV_TAKEOFF, *params, done=self._climbing(sysid, altitude)
+        )
 
     async def land(self, sysid: int) -> MAVLinkMessage | FlightMode:
         """Land here (MAV_CMD_NAV_LAND; the LAND mode where the command is unsupported)."""
         self.setpoints.stop([sysid])
         try:
-            return await self.command_long(sysid, mav.MAV_CMD_NAV_LAND, 0, 0, 0, _NAN, 0, 0, 0)
+            land = self.family(sysid).intents[ModeIntent.LAND]
+            return await self.command_long(
+                sysid, mav.MAV_CMD_NAV_LAND, 0, 0, 0, _NAN, 0, 0, 0, done=self._in_mode(sysid, land)
+            )
         except CommandError as exc:
             if exc.result is not MavResult.UNSUPPORTED:
                 raise
@@ -250,7 +318,10 @@ class Commander:
         """Return to launch (MAV_CMD_NAV_RETURN_TO_LAUNCH; the RTL mode where unsupported)."""
         self.setpoints.stop([sysid])
         try:
-            return await self.command_long(sysid, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH)
+            rtl = self.family(sysid).intents[ModeIntent.RTL]
+            return await self.command_long(
+                sysid, mav.MAV_CMD_NAV_RETURN_TO_LAUNCH, done=self._in_mode(sysid, rtl)
+            )
         except CommandError as exc:
             if exc.result is not MavResult.UNSUPPORTED:
                 raise
@@ -283,22 +354,40 @@ class Commander:
     def _bytewise(self, sysid: int) -> bool:
         return self.family(sysid).bytewise_params
 
-    async def _param_exchange(self, sysid: int, name: str, make: Callable[[], Any]) -> Any:
+    async def _param_exchange(
+        self,
+        sysid: int,
+        name: str,
+        make: Callable[[int], Any],
+        settled: Callable[[int, Any], bool] | None = None,
+    ) -> Any:
+        """Send ``make(attempt)`` until a PARAM_VALUE for ``name`` answers it, with the same
+        backoff and budget as commands; ``settled(attempt, msg)`` (default: any answer)
+        says whether that answer ends the exchange."""
+        cfg = self.config
         key = ("param", sysid, name)
-        timeout = self.config.command_timeout
-        attempts = self.config.command_retries + 1
+        rtt = self.round_trip(sysid)
+        wait = rtt.timeout(
+            cfg.command_timeout, min(cfg.command_timeout, MIN_WAIT_S), cfg.command_max_timeout
+        )
+        start = self.clock.now()
+        end = start + cfg.command_budget
+        attempt = 0
         async with self.expectations.lock(key):
-            for _ in range(attempts):
+            while attempt <= cfg.command_retries and self.clock.now() < end:
                 fut = self.expectations.expect(key)
                 try:
-                    self._route(sysid).send(make())
-                    if await self.clock.wait({fut}, timeout):
-                        return fut.result()
+                    self._route(sysid).send(make(attempt))
+                    if await self.clock.wait({fut}, min(wait, end - self.clock.now())):
+                        msg = fut.result()
+                        if settled is None or settled(attempt, msg):
+                            return msg
                 finally:
                     self.expectations.discard(key, fut)
-        raise ParamError(
-            sysid, name, f"no PARAM_VALUE after {attempts} attempt(s) of {timeout:g} s"
-        )
+                attempt += 1
+                wait = min(cfg.command_max_timeout, wait * cfg.command_backoff)
+        took = self.clock.now() - start
+        raise ParamError(sysid, name, f"no PARAM_VALUE after {attempt} attempt(s) in {took:.3g} s")
 
     async def get_param(self, sysid: int, name: str) -> float | int:
         """Read one parameter (PARAM_REQUEST_READ -> PARAM_VALUE)."""
@@ -306,7 +395,9 @@ class Commander:
         msg = await self._param_exchange(
             sysid,
             name,
-            lambda: mav.MAVLink_param_request_read_message(sysid & 0xFF, compid, name.encode(), -1),
+            lambda _attempt: mav.MAVLink_param_request_read_message(
+                sysid & 0xFF, compid, name.encode(), -1
+            ),
         )
         return decode_param_value(msg.param_value, msg.param_type, bytewise=self._bytewise(sysid))
 
@@ -342,21 +433,30 @@ class Commander:
                 param_type = self._param_types[(sysid, name)]
         bytewise = self._bytewise(sysid)
         wire = encode_param_value(value, param_type, bytewise=bytewise)
+        want = decode_param_value(wire, param_type, bytewise=bytewise)
         compid = int(self.table.compid[self.table.row_of(sysid)])
+        target, pname = sysid & 0xFF, name.encode()
+
+        def make(attempt: int) -> Any:
+            # PARAM_SET, then a re-read and PARAM_SET in turn: the set's echo may be lost
+            # while the value took; a read answers with what the vehicle holds
+            if attempt % 2:
+                return mav.MAVLink_param_request_read_message(target, compid, pname, -1)
+            return mav.MAVLink_param_set_message(target, compid, pname, wire, param_type)
+
+        def holds(msg: Any) -> bool:
+            got = decode_param_value(msg.param_value, msg.param_type, bytewise=bytewise)
+            if isinstance(want, int) or isinstance(got, int):
+                return int(got) == int(want)
+            return math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
+
+        # a read showing the old value means the set was lost: set again; the echo of a
+        # set showing another value is the vehicle's refusal
         msg = await self._param_exchange(
-            sysid,
-            name,
-            lambda: mav.MAVLink_param_set_message(
-                sysid & 0xFF, compid, name.encode(), wire, param_type
-            ),
+            sysid, name, make, lambda attempt, m: holds(m) or attempt % 2 == 0
         )
         got = decode_param_value(msg.param_value, msg.param_type, bytewise=bytewise)
-        want = decode_param_value(wire, param_type, bytewise=bytewise)
-        if isinstance(want, int) or isinstance(got, int):
-            same = int(got) == int(want)
-        else:
-            same = math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9)
-        if not same:
+        if not holds(msg):
             raise ParamError(sysid, name, f"vehicle kept {got!r}, not {value!r}")
         return got
 

@@ -14,6 +14,7 @@ import asyncio
 import math
 import struct
 from collections.abc import Callable, Hashable
+from dataclasses import dataclass
 from enum import IntEnum
 from typing import Any
 
@@ -25,10 +26,12 @@ __all__ = [
     "REASON_SEVERITY",
     "CommandError",
     "CommandTimeout",
+    "Confirmed",
     "Expectations",
     "LinkError",
     "MavResult",
     "ParamError",
+    "RoundTrip",
     "UnknownVehicleError",
     "command_name",
     "decode_param_value",
@@ -36,6 +39,11 @@ __all__ = [
     "run_command",
 ]
 
+MIN_WAIT_S = 0.3
+"""s: the shortest wait for an answer, however fast the link (the vehicle needs time too)."""
+REFUSAL_GRACE_S = 1.5
+"""s: how long a refused re-sent copy waits for the state to show the first copy worked
+(a HEARTBEAT comes every second; a climb shows within half a second)."""
 REASON_SEVERITY = mav.MAV_SEVERITY_WARNING
 """STATUSTEXT at this severity or worse (lower) explains a refusal ("Arm: GCS failsafe on")."""
 
@@ -105,16 +113,17 @@ class CommandError(LinkError):
 
 
 class CommandTimeout(LinkError, TimeoutError):  # noqa: N818 - the name the project uses
-    """No acknowledgement after every attempt."""
+    """No acknowledgement (nor the state it asks for) after every attempt."""
 
     def __init__(self, sysid: int, command: int, attempts: int, timeout: float) -> None:
         self.sysid = sysid
         self.command = command
         self.attempts = attempts
         self.timeout = timeout
+        """s: from the first attempt to giving up."""
         super().__init__(
             f"vehicle {sysid}: no COMMAND_ACK for {command_name(command)} after "
-            f"{attempts} attempt(s) of {timeout:g} s"
+            f"{attempts} attempt(s) in {timeout:.3g} s"
         )
 
 
@@ -174,6 +183,48 @@ class Expectations:
         return sum(len(v) for v in self._waiting.values())
 
 
+@dataclass(frozen=True, slots=True)
+class Confirmed:
+    """A command found done by the vehicle's own state (HEARTBEAT mode or armed bit, its
+    climb) rather than by its COMMAND_ACK: the ACK was lost, or a re-sent copy was refused
+    because the first had already taken effect."""
+
+    sysid: int
+    command: int
+    result: MavResult | None = None
+    """The refusal the vehicle answered to a late copy, if any."""
+
+
+class RoundTrip:
+    """The command round trip measured on one vehicle's link (RFC 6298's smoothed mean and
+    deviation; only first attempts are measured, as Karn's rule says, since an ACK after a
+    resend cannot be matched to its copy)."""
+
+    def __init__(self) -> None:
+        self.srtt: float | None = None
+        """s: smoothed round trip; None until the first sample."""
+        self.rttvar = 0.0
+        """s: smoothed mean deviation."""
+        self.samples = 0
+
+    def add(self, rtt: float) -> None:
+        if rtt < 0:
+            return
+        self.samples += 1
+        if self.srtt is None:
+            self.srtt, self.rttvar = rtt, rtt / 2.0
+            return
+        self.rttvar = 0.75 * self.rttvar + 0.25 * abs(self.srtt - rtt)
+        self.srtt = 0.875 * self.srtt + 0.125 * rtt
+
+    def timeout(self, default: float, lo: float, hi: float) -> float:
+        """s: how long to wait for an answer: srtt + 4 rttvar within [lo, hi]; ``default``
+        before any sample."""
+        if self.srtt is None:
+            return default
+        return min(hi, max(lo, self.srtt + 4.0 * self.rttvar))
+
+
 async def run_command(
     expectations: Expectations,
     send: Callable[[int], None],
@@ -184,45 +235,77 @@ async def run_command(
     retries: int,
     clock: MissionClock | Callable[[], float],
     progress_timeout: float | None = None,
+    backoff: float = 1.0,
+    max_timeout: float | None = None,
+    budget: float | None = None,
+    rtt: RoundTrip | None = None,
+    done: Callable[[], bool] | None = None,
+    poll: float = 0.05,
 ) -> Any:
     """Send a command and wait for its COMMAND_ACK; return the ACK when ACCEPTED.
 
     ``send(attempt)`` puts attempt 0, 1, ... on the wire (COMMAND_LONG's confirmation).
-    Each attempt waits ``timeout`` seconds of ``clock`` (a MissionClock, or a callable
-    giving seconds of the loop's own clock); after ``retries`` resends the
-    command times out. IN_PROGRESS stops the resends and waits up to ``progress_timeout``
-    (default 10 * timeout) after each progress report for the final result.
+    The first attempt waits ``timeout`` seconds of ``clock`` (a MissionClock, or a callable
+    giving seconds of the loop's own clock), or what ``rtt`` has measured on this link;
+    each resend waits ``backoff`` times longer, up to ``max_timeout``; after ``retries``
+    resends, or when ``budget`` seconds have gone, the command times out. IN_PROGRESS stops
+    the resends and waits up to ``progress_timeout`` (default 10 * timeout) after each
+    progress report for the final result.
+
+    ``done()`` is the vehicle's state showing the command took effect (checked every
+    ``poll`` s): when it holds, or when the vehicle refuses while it holds (a late copy of
+    a command that already worked), the command is ``Confirmed`` without its ACK.
     Raises CommandError(result) or CommandTimeout.
     """
     if not isinstance(clock, MissionClock):
         clock = MissionClock(1.0, wall=clock)
     key = ("ack", sysid, command)
     progress_timeout = 10.0 * timeout if progress_timeout is None else progress_timeout
+    hi = max(timeout, max_timeout if max_timeout is not None else timeout)
+    wait = rtt.timeout(timeout, min(timeout, MIN_WAIT_S), hi) if rtt is not None else timeout
+    start = clock.now()
+    end = math.inf if budget is None else start + budget
     attempts = 0
     async with expectations.lock(key):
         fut = expectations.expect(key)  # registered before the first byte goes out
         try:
-            while attempts <= retries:
+            while attempts <= retries and clock.now() < end:
                 send(attempts)
+                sent = clock.now()
                 attempts += 1
-                deadline = clock.now() + timeout
+                deadline = min(sent + wait, end)
                 while True:
+                    if done is not None and done():
+                        return Confirmed(sysid, command)
                     remaining = deadline - clock.now()
                     if remaining <= 0:
                         break
-                    if not await clock.wait({fut}, remaining):
+                    step = remaining if done is None else min(remaining, poll)
+                    if not await clock.wait({fut}, step):
                         continue  # re-check the clock: it, not the sleep, decides
                     ack = fut.result()
                     result = MavResult(ack.result)
+                    if attempts == 1 and rtt is not None:
+                        rtt.add(clock.now() - sent)
                     if result is MavResult.IN_PROGRESS:
                         fut = expectations.expect(key)
                         deadline = clock.now() + progress_timeout
+                        end = max(end, deadline)
                         retries = -1  # no more resends: the vehicle is working on it
                         continue
                     if result is MavResult.ACCEPTED:
                         return ack
+                    if done is not None and attempts > 1:
+                        # a late copy refused: if the first took, the state shows it soon
+                        if await clock.wait_until(done, max(wait, REFUSAL_GRACE_S), poll):
+                            return Confirmed(sysid, command, result)
+                    elif done is not None and done():
+                        return Confirmed(sysid, command, result)
                     raise CommandError(sysid, command, result)
-            raise CommandTimeout(sysid, command, attempts, timeout)
+                wait = min(hi, wait * backoff)
+            if done is not None and done():
+                return Confirmed(sysid, command)
+            raise CommandTimeout(sysid, command, attempts, clock.now() - start)
         finally:
             expectations.discard(key, fut)
 

@@ -37,9 +37,17 @@ class LinkConfig:
     rate_period: float = 1.0
     """How often per-message rates and packet loss are refreshed."""
     command_timeout: float = 1.0
-    """Wait for each attempt's COMMAND_ACK (or PARAM_VALUE)."""
-    command_retries: int = 3
-    """Resends after the first attempt before CommandTimeout."""
+    """Wait for the first attempt's COMMAND_ACK (or PARAM_VALUE) until a round trip has
+    been measured on the vehicle's link; then srtt + 4 rttvar (RFC 6298), at least 0.2 s."""
+    command_retries: int = 10
+    """Resends after the first attempt before CommandTimeout (COMMAND_LONG.confirmation
+    counts them). With ``command_budget`` this survives 30 % loss each way."""
+    command_backoff: float = 1.5
+    """Each resend waits this many times longer than the one before..."""
+    command_max_timeout: float = 3.0
+    """...up to this long."""
+    command_budget: float = 20.0
+    """The most time one command (or parameter exchange) may take in all."""
     request_streams: bool = True
     """Ask each new (or regained) vehicle for ``stream_rates``."""
     stream_rates: dict[str, float] = field(default_factory=_default_streams)

@@ -1,0 +1,90 @@
+"""A vehicle that never does what it is asked does not end the swarm's mission: it is
+named with its own reason and left out while ``[swarm] min_vehicles`` remain (issue 12).
+The bundled simulator in process, in virtual time (the fast lane)."""
+
+from __future__ import annotations
+
+import io
+from pathlib import Path
+
+import numpy as np
+from inprocess import InProcessSitl, flying
+from virtualtime import run_virtual
+
+from swarmgcs import mission as mission_mod
+from swarmgcs.link.gcs import GroundStation
+from swarmgcs.runner import Runner
+
+MISSION = """
+name = "fly-on"
+[swarm]
+{swarm}
+[sitl]
+count = 4
+home = [47.397742, 8.545594, 488.0]
+layout = "grid"
+spread = 12.0
+seed = 2
+[control]
+T = 0.1
+k_v = 0.3
+[[stage]]
+kind = "takeoff"
+altitude = 5.0
+timeout = 40.0
+[[stage]]
+kind = "formation"
+name = "square"
+shape = "square"
+spacing = 6.0
+altitude = 8.0
+tolerance = 0.5
+hold = 1.0
+timeout = 60.0
+[[stage]]
+kind = "land"
+timeout = 60.0
+"""
+REFUSER = 2
+"""Vehicle index (system id 3) whose battery is below its arming voltage, for good."""
+
+
+async def fly(path: Path) -> tuple[dict, str, InProcessSitl]:
+    m = mission_mod.load(path)
+    sim = InProcessSitl.for_mission(m)
+    assert sim.fleet.set_param(REFUSER, "BATT_ARM_VOLT", 14.0)  # its battery gives 12.6 V
+    async with GroundStation(origin=m.sitl.home) as gcs, flying(sim, gcs):
+        ids = await gcs.wait_ready(count=4, timeout=30.0, min_fix=3)
+        out = io.StringIO()
+        summary = await Runner(m, gcs, ids, out=out).run()
+        return summary, out.getvalue(), sim
+
+
+def write(tmp_path: Path, swarm: str) -> Path:
+    path = tmp_path / "fly_on.toml"
+    path.write_text(MISSION.format(swarm=swarm))
+    return path
+
+
+def test_a_vehicle_that_never_arms_is_left_out_and_the_others_fly_the_mission(tmp_path):
+    summary, said, sim = run_virtual(fly(write(tmp_path, "min_vehicles = 3")), timeout=300)
+    assert summary["result"] == "ok", said[-3000:]
+    assert [s["completed"] for s in summary["stages"]] == [True, True, True]
+    assert summary["stages"][1]["final_rms_m"] < 0.5
+    assert list(summary["dropped"]) == ["3"]
+    assert "Arm: Battery 1 below minimum arming voltage" in summary["dropped"]["3"]
+    assert "vehicle 3: COMPONENT_ARM_DISARM refused with MAV_RESULT FAILED" in said
+    assert "flying on with the other 3 (at least 3 needed)" in said
+    # the simulator's truth: three flew the square and landed, vehicle 3 never left the ground
+    assert summary["landed"] == 4 and not sim.fleet.armed.any()
+    assert sim.world.time_s > 20.0
+    assert (sim.world.position_enu[:, 2] < 0.05).all()
+
+
+def test_by_default_every_vehicle_is_needed_and_nobody_is_left_in_the_air(tmp_path):
+    summary, said, sim = run_virtual(fly(write(tmp_path, "")), timeout=300)
+    assert "arming" in summary["result"] and "1 of 4 vehicles failed" in summary["result"]
+    assert "[swarm] min_vehicles is 4: the mission ends" in said
+    assert summary["stages"] == [] or not summary["stages"][0]["completed"]
+    assert not sim.fleet.armed.any()
+    assert np.all(sim.world.position_enu[:, 2] < 0.05)
