@@ -422,6 +422,18 @@ def formation_velocity(
     return saturate_common(u, params.v_max)
 
 
+def predict_positions(
+    p: np.ndarray, v: np.ndarray, age: np.ndarray, max_age: float
+) -> np.ndarray:
+    """(N, 3) m: each position advanced by its velocity (N, 3) m/s for the age (N,) s of
+    its report, at most ``max_age`` s (NaN or negative ages: not advanced). The paper
+    assumes perfect, synchronous state; a radio delivers it late and lossy."""
+    a = np.nan_to_num(np.asarray(age, dtype=float), nan=0.0)
+    a = np.clip(a, 0.0, max_age)
+    step = np.nan_to_num(np.asarray(v, dtype=float), nan=0.0) * a[:, None]
+    return np.asarray(p, dtype=float) + step
+
+
 def setpoints(p: np.ndarray, u: np.ndarray, T: float) -> tuple[np.ndarray, np.ndarray]:
     """(p_d (N, 3) m ENU, v_d (N, 3) m/s ENU): p_d = p + T u (eq. 20), v_d = u (feed-forward)."""
     p = np.asarray(p, dtype=float)

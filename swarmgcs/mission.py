@@ -143,6 +143,13 @@ class Safety:
     """A stage that does not complete in its timeout: land all, RTL all, or go on."""
     end: str = field(default="land", metadata={"choices": ("land", "rtl")})
     """How an aborted or interrupted mission brings the vehicles down."""
+    gps_max_speed: float = field(default=20.0, metadata={"positive": True})
+    """m/s: a reported position further than this speed (plus ``gps_error_m``) from the last
+    believed one is not believed: the vehicle is held (BRAKE) and the others keep clear."""
+    gps_error_m: float = field(default=5.0, metadata={"min": 0.0})
+    """m: GPS error allowed on top of the motion."""
+    gps_rejoin_s: float = field(default=3.0, metadata={"positive": True})
+    """s: plausible reports (and a 3D fix) for this long, and a held vehicle rejoins."""
     gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
     """What a vehicle does if the ground station falls silent in flight: before arming,
     each family's GCS failsafe is set (ArduPilot FS_GCS_ENABLE 5 or 1, PX4 NAV_DLL_ACT 3

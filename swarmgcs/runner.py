@@ -37,8 +37,11 @@ from swarmgcs.link.commands import REASON_SEVERITY, CommandError, MavResult
 from swarmgcs.link.fleet import FleetError, FleetResult, error_reason
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.modes import ModeIntent
+from swarmgcs.link.state import PositionGate
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
+PREDICT_MAX_S = 1.0
+"""s: the longest a neighbour's last report is advanced by its velocity for the law."""
 HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
 TAKEOFF_BAND_M = 0.5
@@ -160,6 +163,14 @@ class Runner:
         self.dropped: dict[int, str] = {}
         """Vehicle id -> why it was left out of the mission (a command it never did)."""
         self._ids_set = set(self.sysids)
+        self._degraded = np.zeros(len(self.sysids), dtype=bool)
+        """Vehicles known degraded at the last tick."""
+        self._tasks: set[asyncio.Task[Any]] = set()
+        """Background commands (BRAKE or GUIDED for degraded vehicles)."""
+        s = self.mission.safety
+        self.gcs.table.gate = PositionGate(
+            max_speed=s.gps_max_speed, error_m=s.gps_error_m, rejoin_s=s.gps_rejoin_s
+        )
         self._texts_seen = 0
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
@@ -200,11 +211,28 @@ class Runner:
         return self.gcs.table.velocities_enu[self.rows]
 
     def lost_mask(self) -> np.ndarray:
-        return np.asarray(self.gcs.table.lost[self.rows], dtype=bool)
+        """(N,) bool: lost (silent), or its position older than the lost timeout."""
+        t = self.gcs.table
+        age = self.gcs.now() - t.last_position[self.rows]
+        with np.errstate(invalid="ignore"):
+            stale = age > self.gcs.config.lost_timeout
+        return np.asarray(t.lost[self.rows], dtype=bool) | stale
+
+    def degraded_mask(self) -> np.ndarray:
+        """(N,) bool: its position is not believed (the vehicle table's PositionGate)."""
+        return np.asarray(self.gcs.table.degraded[self.rows], dtype=bool)
+
+    def law_positions(self) -> np.ndarray:
+        """(N, 3) m ENU: each vehicle where it is now by its last report, advanced by its
+        last velocity for the age of that report (at most ``PREDICT_MAX_S``): on a lossy,
+        late radio the law sees where the neighbours are, not where they were."""
+        t = self.gcs.table
+        age = self.gcs.now() - t.last_position[self.rows]
+        return control.predict_positions(self.positions(), self.velocities(), age, PREDICT_MAX_S)
 
     def in_mission(self) -> np.ndarray:
-        """(N,) bool: vehicles still flown by the law (not lost, not taken out)."""
-        out = ~self.lost_mask()
+        """(N,) bool: vehicles still flown by the law (not lost, not degraded, not out)."""
+        out = ~self.lost_mask() & ~self.degraded_mask()
         if self.landed_ids:
             out &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids))
         return out
@@ -268,6 +296,8 @@ class Runner:
                 reason=result,
             )
             await self._bring_down(self.mission.safety.end)
+        for task in list(self._tasks):  # nothing of the mission outlives it
+            task.cancel()
         landed = self._landed_count()
         all_done = len(self.results) == len(self.mission.stages) and all(
             r.completed for r in self.results
@@ -597,9 +627,10 @@ class Runner:
                 res.note = "skipped by the operator"
                 res.skipped = True
                 break
+            self._watch_degraded()
             active = self.in_mission()
             if not np.array_equal(active, members):
-                gone = ids[members & ~active].tolist()
+                gone = ids[members & ~active & ~self.degraded_mask()].tolist()
                 if gone and self.mission.safety.on_lost != "continue":
                     raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
                 self.emit(
@@ -615,8 +646,9 @@ class Runner:
                 paused_s += law.T
                 p_d, v_d = self._pause_hold, np.zeros_like(p)
             else:
-                u = control.formation_velocity(p, v, goals_of, law, members=members)
-                p_d, v_d = control.setpoints(p, u, law.T)
+                q = self.law_positions()
+                u = control.formation_velocity(q, v, goals_of, law, members=members)
+                p_d, v_d = control.setpoints(q, u, law.T)
             send = members & np.isfinite(p_d).all(axis=1)
             if send.any():
                 self.gcs.send_setpoints_enu(ids[send], p_d[send], v_d[send])
@@ -644,6 +676,51 @@ class Runner:
         res.duration_s = self.now() - start
         self.hold_all()
         return res
+
+    def _watch_degraded(self) -> None:
+        """A vehicle whose position is not believed stops where it is (BRAKE: it holds
+        where it believes it is, so a wrong position does not fly it anywhere) and leaves
+        the law; the others keep clear of its last believed position. When its reports
+        are consistent again it is put back in GUIDED and re-assigned."""
+        now = self.degraded_mask()
+        ids = np.asarray(self.sysids)
+        if self.landed_ids:
+            out = np.isin(ids, list(self.landed_ids))
+        else:
+            out = np.zeros(len(ids), dtype=bool)
+        new = ids[now & ~self._degraded & ~out].tolist()
+        back = ids[~now & self._degraded & ~out].tolist()
+        self._degraded = now.copy()
+        t = self.gcs.table
+        if new:
+            why = {s: str(t.degraded_reason[t.row_of(s)]) for s in new}
+            self.emit(
+                "degraded",
+                f"not believed, held (BRAKE): {grouped_lines(why)}",
+                reasons=why,
+            )
+            self.gcs.stop_setpoints(new)
+            self._background(self.gcs.fleet.set_mode(ModeIntent.BRAKE, new, check=False))
+        if back:
+            self.emit("rejoin", f"{compact_ids(back)}: position believed again, rejoining")
+            self._background(self.gcs.fleet.set_mode(ModeIntent.GUIDED, back, check=False))
+
+    def _background(self, coro) -> None:
+        """Commands that must not stall the tick (their outcome is logged when done)."""
+        task = asyncio.ensure_future(coro)
+        self._tasks.add(task)
+
+        def done(tk: asyncio.Task) -> None:
+            self._tasks.discard(tk)
+            if tk.cancelled():
+                return
+            exc = tk.exception()
+            res = tk.result() if exc is None else None
+            if exc is not None or (res is not None and res.failed):
+                why = str(exc) if exc is not None else grouped_lines(res.reasons())
+                self.emit("warning", f"{getattr(res, 'operation', 'command')} failed: {why}")
+
+        task.add_done_callback(done)
 
     def _assign(self, spec: formations.FormationSpec, active: np.ndarray):
         """Assign the active vehicles to the formation's goals from where they are now."""
@@ -725,7 +802,8 @@ class Runner:
     ) -> None:
         """Metrics and one log row; two airborne vehicles closer than the abort separation
         end the mission (except while it is already coming down)."""
-        live = self.in_mission() & np.isfinite(p).all(axis=1)
+        # degraded vehicles are held where they were last believed: still obstacles
+        live = (self.in_mission() | self.degraded_mask()) & np.isfinite(p).all(axis=1)
         airborne = live & (p[:, 2] > 1.0)
         sep = control.min_separation(p[airborne]) if airborne.sum() >= 2 else math.inf
         if math.isfinite(sep):

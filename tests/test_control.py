@@ -18,6 +18,7 @@ from swarmgcs.control import (
     lyapunov_eq11,
     min_separation,
     neighbour_graph,
+    predict_positions,
     repulsion,
     repulsion_magnitude,
     repulsion_pair,
@@ -313,3 +314,14 @@ def test_a_wider_stronger_repulsion_keeps_3m_over_the_same_starts():
         assert min(path_min_separation(run1.p), path_min_separation(run2.p)) >= 3.0
         assert settle_time(run1.t, rms_series(run1.p, g1)) <= 20.0
         assert settle_time(run2.t, rms_series(run2.p, g2)) <= 5.0
+
+
+def test_prediction_advances_each_report_by_its_age_within_a_bound():
+    p = np.array([[0.0, 0.0, 10.0], [5.0, 0.0, 10.0], [9.0, 9.0, 9.0]])
+    v = np.array([[1.0, 0.0, 0.0], [0.0, -2.0, 0.5], [np.nan, 0.0, 0.0]])
+    age = np.array([0.3, 5.0, np.nan])
+    q = predict_positions(p, v, age, 1.0)
+    np.testing.assert_allclose(q[0], [0.3, 0.0, 10.0])
+    np.testing.assert_allclose(q[1], [5.0, -2.0, 10.5])  # capped at 1 s
+    np.testing.assert_allclose(q[2], p[2])  # unknown velocity or age: as reported
+    assert (predict_positions(p, v, -age, 1.0)[:2] == p[:2]).all()  # no going back

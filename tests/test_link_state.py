@@ -171,3 +171,57 @@ def test_each_decoder_stores_its_message_into_the_row():
     assert s.battery_voltage == pytest.approx(12.6) and s.battery_remaining == 77.0
     assert t.prearm[r] == 0  # present, not healthy: failing
     assert s.landed_state == mav.MAV_LANDED_STATE_IN_AIR
+
+
+def _gpi(t_ms: int, north_m: float = 0.0, up_m: float = 10.0, lat0: float = 47.397742):
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    lat = lat0 + north_m / 111_319.49
+    return mav.MAVLink_global_position_int_message(
+        t_ms, round(lat * 1e7), 85455940, round((488 + up_m) * 1e3), round(up_m * 1e3),
+        0, 0, 0, 0,
+    )
+
+
+def test_a_glitching_position_is_not_believed_and_is_believed_again_when_consistent():
+    from swarmgcs.link.state import DECODERS, decode_global_position_int
+
+    t = VehicleTable(FRAME)
+    r = t.add(1)
+    now = 0.0
+    for k in range(10):  # 10 Hz, 2 m/s north: believed
+        now = k * 0.1
+        decode_global_position_int(t, _gpi(k * 100, 0.2 * k), r, now)
+    assert not t.degraded[r] and t.state(1).position_enu[1] == pytest.approx(1.8, abs=0.05)
+    for k in range(10, 40):  # 3 s at 200 m north: a glitch
+        now = k * 0.1
+        decode_global_position_int(t, _gpi(k * 100, 200.0), r, now)
+        assert t.degraded[r] and "jumped" in t.degraded_reason[r]
+    assert t.position_rejects[r] == 30
+    assert t.state(1).position_enu[1] == pytest.approx(1.8, abs=0.05)  # the last good one
+    for k in range(40, 100):  # back where it was held: believed again after 3 s
+        now = k * 0.1
+        decode_global_position_int(t, _gpi(k * 100, 1.8), r, now)
+        if k < 70:
+            assert t.degraded[r], k
+    assert not t.degraded[r] and t.degraded_reason[r] == ""
+    # a report from before the one held (the radio reordered them) is dropped
+    decode_global_position_int(t, _gpi(9_000, 50.0), r, now)
+    assert t.stale_positions[r] == 1 and t.state(1).position_enu[1] == pytest.approx(1.8, abs=0.05)
+    # 0/0 and kilometres away are not believed either
+    zero = _gpi(10_000)
+    zero.lat = zero.lon = 0
+    decode_global_position_int(t, zero, r, now)
+    assert t.degraded[r] and t.degraded_reason[r] == "position 0/0"
+    # a lost 3D fix while armed degrades; a fix for 3 s clears it
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    t2 = VehicleTable(FRAME)
+    r2 = t2.add(2)
+    t2.store["armed"][r2] = True
+    gps = mav.MAVLink_gps_raw_int_message
+    DECODERS[mav.MAVLINK_MSG_ID_GPS_RAW_INT](t2, gps(0, 1, 0, 0, 0, 0, 0, 0, 0, 4), r2, 1.0)
+    assert t2.degraded[r2] and t2.degraded_reason[r2].startswith("GPS fix 1")
+    for k in range(2, 6):
+        DECODERS[mav.MAVLINK_MSG_ID_GPS_RAW_INT](t2, gps(0, 3, 0, 0, 0, 0, 0, 0, 0, 9), r2, k)
+    assert not t2.degraded[r2]

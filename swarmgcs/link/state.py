@@ -31,7 +31,14 @@ from swarmgcs.geo import MissionFrame
 
 from .modes import Autopilot, FlightMode, decode_mode
 
-__all__ = ["DECODERS", "TRACKED_MESSAGES", "Column", "VehicleState", "VehicleTable"]
+__all__ = [
+    "DECODERS",
+    "TRACKED_MESSAGES",
+    "Column",
+    "PositionGate",
+    "VehicleState",
+    "VehicleTable",
+]
 
 TRACKED_MESSAGES: tuple[str, ...] = (
     "HEARTBEAT",
@@ -49,6 +56,41 @@ _NAN = math.nan
 _UINT16_MAX = 0xFFFF
 _ARMED = mav.MAV_MODE_FLAG_SAFETY_ARMED
 _PREARM = mav.MAV_SYS_STATUS_PREARM_CHECK
+
+
+@dataclass(frozen=True)
+class PositionGate:
+    """What a believable position report is. A report that moved further than the airframe
+    can fly since the last believed one (plus the GPS error), an altitude step of the same
+    kind, 0/0, or a place ``far_m`` from the mission origin is not believed: the position
+    held stays the last good one and the vehicle is marked degraded, as is a GPS fix below
+    3D. It is believed again after its reports have been plausible for ``rejoin_s``."""
+
+    max_speed: float = 20.0
+    """m/s: the fastest the airframe flies (horizontally)."""
+    max_climb: float = 10.0
+    """m/s: the fastest it climbs or sinks."""
+    error_m: float = 5.0
+    """m: GPS error allowed on top of the motion."""
+    max_gap_s: float = 2.0
+    """s: a longer silence does not widen what is plausible (a held vehicle stays put)."""
+    rejoin_s: float = 3.0
+    """s: plausible reports for this long end the degraded state."""
+    far_m: float = 5000.0
+    """m from the mission origin: a report further away is not believed."""
+    min_fix: int = 3
+    """GPS_RAW_INT.fix_type below this (3: 3D) degrades the vehicle."""
+
+    def plausible(self, d_horizontal: float, d_vertical: float, dt: float) -> bool:
+        dt = min(max(dt, 0.0), self.max_gap_s)
+        return (
+            d_horizontal <= self.max_speed * dt + self.error_m
+            and d_vertical <= self.max_climb * dt + self.error_m
+        )
+
+
+_M_PER_DEG = 111_319.49
+"""m per degree of latitude (and of longitude at the equator): enough to judge a jump."""
 
 
 class Column(Generic[D]):
@@ -167,6 +209,17 @@ class VehicleTable:
     first_heard = Column(np.float64, _NAN, "When the vehicle was first heard", unit="s")
     last_heard = Column(np.float64, _NAN, "When any message of it last came", unit="s")
     lost = Column(np.bool_, False, "Silent for longer than the lost timeout")
+    # ------------------------------------------------------------- plausibility (PositionGate)
+    degraded = Column(np.bool_, False, "Its position is not believed (a glitch, no 3D fix)")
+    degraded_reason = Column(np.object_, "", "Why the position is not believed")
+    consistent_since = Column(
+        np.float64, _NAN, "While degraded: since when its reports are plausible again", unit="s"
+    )
+    position_rejects = Column(np.int64, 0, "Position reports not believed")
+    position_boot_ms = Column(
+        np.int64, -1, "GLOBAL_POSITION_INT.time_boot_ms of the position held", unit="ms"
+    )
+    stale_positions = Column(np.int64, 0, "Position reports older than the one held (reordered)")
     streams_requested = Column(np.bool_, False, "Its telemetry streams have been asked for")
     packets_received = Column(np.int64, 0, "Frames received (from sequence numbers)")
     packets_lost = Column(np.int64, 0, "Frames lost (sequence gaps)")
@@ -200,6 +253,8 @@ class VehicleTable:
         """MAVLink message id -> column of ``counts``/``rates``."""
         self.position_version = 0
         """Bumped on every position write; lets readers cache derived arrays."""
+        self.gate: PositionGate | None = PositionGate()
+        """What a believable position report is; None believes everything."""
         self._enu_cache: tuple[int, MissionFrame | None, np.ndarray] | None = None
         self._rate_clock: float | None = None
         self._rate_counts = np.zeros((self._cap, len(TRACKED_MESSAGES)), dtype=np.int64)
@@ -368,10 +423,19 @@ def decode_heartbeat(t: VehicleTable, m: Any, row: int, now: float) -> None:
 
 def decode_global_position_int(t: VehicleTable, m: Any, row: int, now: float) -> None:
     st = t.store
-    st["lat"][row] = m.lat * 1e-7
-    st["lon"][row] = m.lon * 1e-7
+    held_ms = st["position_boot_ms"][row]
+    if 0 <= m.time_boot_ms < held_ms and held_ms - m.time_boot_ms < 10_000:
+        st["stale_positions"][row] += 1  # older than the one held: reordered by the radio
+        return
+    lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.relative_alt * 1e-3
+    gate = t.gate
+    if gate is not None and not _believed(t, gate, row, lat, lon, alt, m.time_boot_ms, now):
+        return
+    st["position_boot_ms"][row] = m.time_boot_ms
+    st["lat"][row] = lat
+    st["lon"][row] = lon
     st["alt_msl"][row] = m.alt * 1e-3
-    st["alt_rel"][row] = m.relative_alt * 1e-3
+    st["alt_rel"][row] = alt
     v = st["velocities_enu"]  # NED cm/s -> ENU m/s, scalar stores (geo.ned_to_enu allocates)
     v[row, 0] = m.vy * 0.01
     v[row, 1] = m.vx * 0.01
@@ -381,9 +445,70 @@ def decode_global_position_int(t: VehicleTable, m: Any, row: int, now: float) ->
     t.position_version += 1
 
 
+def _believed(
+    t: VehicleTable,
+    gate: PositionGate,
+    row: int,
+    lat: float,
+    lon: float,
+    alt: float,
+    boot_ms: int,
+    now: float,
+) -> bool:
+    """Judge one position report against the last believed one (scalar arithmetic: this
+    runs for every report). Marks the vehicle degraded or, after ``rejoin_s`` of
+    plausible reports, believed again. True when the report is to be stored."""
+    st = t.store
+    why = ""
+    if lat == 0.0 and lon == 0.0:
+        why = "position 0/0"
+    elif t.frame is not None:
+        dn = (lat - t.frame.lat) * _M_PER_DEG
+        de = (lon - t.frame.lon) * _M_PER_DEG * math.cos(math.radians(t.frame.lat))
+        if math.hypot(dn, de) > gate.far_m:
+            why = f"position {math.hypot(dn, de) / 1000:.1f} km from the origin"
+    held_lat = st["lat"][row]
+    if not why and not math.isnan(held_lat):
+        dn = (lat - held_lat) * _M_PER_DEG
+        de = (lon - st["lon"][row]) * _M_PER_DEG * math.cos(math.radians(lat))
+        dh, dv = math.hypot(dn, de), abs(alt - st["alt_rel"][row])
+        dt = (boot_ms - st["position_boot_ms"][row]) * 1e-3
+        if not gate.plausible(dh, dv, dt):
+            why = f"position jumped {dh:.0f} m (up {dv:.0f} m) in {max(dt, 0.0):.2f} s"
+    if why:
+        st["position_rejects"][row] += 1
+        st["consistent_since"][row] = _NAN
+        if not st["degraded"][row] or not str(st["degraded_reason"][row]).startswith("GPS fix"):
+            st["degraded"][row] = True
+            st["degraded_reason"][row] = why
+        return False
+    if st["degraded"][row] and not str(st["degraded_reason"][row]).startswith("GPS fix"):
+        since = st["consistent_since"][row]
+        if math.isnan(since):
+            st["consistent_since"][row] = now
+        elif now - since >= gate.rejoin_s:
+            st["degraded"][row] = False
+            st["degraded_reason"][row] = ""
+    return True
+
+
 def decode_gps_raw_int(t: VehicleTable, m: Any, row: int, now: float) -> None:
     st = t.store
     st["gps_fix"][row] = m.fix_type
+    gate = t.gate
+    if gate is not None and st["armed"][row]:  # on the ground a fix is waited for, not judged
+        reason = str(st["degraded_reason"][row])
+        if m.fix_type < gate.min_fix:
+            st["degraded"][row] = True
+            st["degraded_reason"][row] = f"GPS fix {m.fix_type} (below {gate.min_fix})"
+            st["consistent_since"][row] = _NAN
+        elif reason.startswith("GPS fix"):
+            since = st["consistent_since"][row]
+            if math.isnan(since):
+                st["consistent_since"][row] = now
+            elif now - since >= gate.rejoin_s:
+                st["degraded"][row] = False
+                st["degraded_reason"][row] = ""
     st["satellites"][row] = m.satellites_visible if m.satellites_visible != 255 else -1
 
 
