@@ -276,6 +276,7 @@ class Runner:
                         raise MissionAbort(f"stage '{stage.name}' {res.note}", policy)
         except MissionAbort as abort:
             result = abort.reason
+            self._record_aborted_stage(abort.reason)
             self.emit(
                 "abort",
                 f"mission ends early: {abort.reason}; {abort.how} all",
@@ -285,10 +286,12 @@ class Runner:
             await self._bring_down(abort.how)
         except (FleetError, TimeoutError) as exc:
             result = str(exc)
+            self._record_aborted_stage(result)
             self.emit("abort", f"mission ends early: {exc}; land all", reason=str(exc))
             await self._bring_down(self.mission.safety.end)
         except Exception as exc:  # a bug must still bring the swarm down, and say so
             result = f"internal error: {type(exc).__name__}: {exc}"
+            self._record_aborted_stage(result)
             self.emit(
                 "abort",
                 f"mission ends early on an internal error ({result}); "
@@ -320,6 +323,14 @@ class Runner:
             "stages": [r.as_dict() for r in self.results],
             "dropped": {str(s): why for s, why in sorted(self.dropped.items())},
         }
+
+    def _record_aborted_stage(self, why: str) -> None:
+        """The stage the mission ended in stays in the summary: not completed, and why."""
+        index = self.status.stage_index
+        if 0 <= index < len(self.mission.stages) and len(self.results) == index:
+            stage = self.mission.stages[index]
+            res = StageResult(stage.name, stage.kind, note=f"aborted: {why}")
+            self.results.append(res)
 
     def _landed_count(self) -> int:
         t = self.gcs.table
@@ -853,13 +864,21 @@ class Runner:
         self._last_progress = wall
         self.relay_statustext()
         s = self.status
+        held = int(self.degraded_mask().sum())
         print(
-            f"[{s.elapsed_s:7.1f} s] {s.stage:<10} RMS {s.rms_error_m:6.2f} m  max "
-            f"{s.max_error_m:6.2f} m  min sep {s.min_separation_m:6.2f} m  vehicles "
-            f"{s.vehicles - s.lost}/{s.vehicles}" + ("  PAUSED" if s.paused else ""),
+            f"[{s.elapsed_s:7.1f} s] {s.stage:<10} RMS {_figure(s.rms_error_m)} m  max "
+            f"{_figure(s.max_error_m)} m  min sep {_figure(s.min_separation_m)} m  vehicles "
+            f"{s.vehicles - s.lost}/{s.vehicles}"
+            + (f"  held {held}" if held else "")
+            + ("  PAUSED" if s.paused else ""),
             file=self.out,
             flush=True,
         )
+
+
+def _figure(x: float) -> str:
+    """A progress figure, or "-" where it does not apply (no goal yet, one vehicle up)."""
+    return f"{x:6.2f}" if math.isfinite(x) else "     -"
 
 
 def _overshoot(p: np.ndarray, starts: np.ndarray, goals: np.ndarray, members: np.ndarray) -> float:

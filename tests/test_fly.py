@@ -146,7 +146,9 @@ def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
     assert summary["result"].startswith("interrupted")
     assert summary["landed"] == 20
     names = [s["name"] for s in summary["stages"]]
-    assert names == ["takeoff"]  # the square never completed
+    assert names == ["takeoff", "square"]  # the square stays, not completed, and why
+    assert not summary["stages"][1]["completed"]
+    assert summary["stages"][1]["note"].startswith("aborted: interrupted")
     events = [e["kind"] for e in read_events(flight)]
     assert "abort" in events and events[-1] == "landed"
     assert read_record(flight).scalars["t"].size > 50
@@ -188,5 +190,6 @@ def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeyp
         sitl.stop()
     assert summary["result"] == "internal error: RuntimeError: boom"
     assert summary["landed"] == 4
-    assert [s["name"] for s in summary["stages"]] == ["takeoff"]
+    assert [s["name"] for s in summary["stages"]] == ["takeoff", "square"]
+    assert summary["stages"][1]["note"] == "aborted: internal error: RuntimeError: boom"
     assert "internal error" in said and "all 4 vehicles landed and disarmed" in said

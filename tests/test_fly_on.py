@@ -75,6 +75,8 @@ def test_a_vehicle_that_never_arms_is_left_out_and_the_others_fly_the_mission(tm
     assert "Arm: Battery 1 below minimum arming voltage" in summary["dropped"]["3"]
     assert "vehicle 3: COMPONENT_ARM_DISARM refused with MAV_RESULT FAILED" in said
     assert "flying on with the other 3 (at least 3 needed)" in said
+    # progress lines print "-" where a figure does not apply (no goal during take-off)
+    assert "takeoff    RMS      - m" in said and "nan" not in said and " inf " not in said
     # the simulator's truth: three flew the square and landed, vehicle 3 never left the ground
     assert summary["landed"] == 4 and not sim.fleet.armed.any()
     assert sim.world.time_s > 20.0
