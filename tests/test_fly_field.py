@@ -32,7 +32,7 @@ HOME = (47.397742, 8.545594, 488.0)
 
 
 def small_mission(path: Path, urls: list[str]) -> Path:
-    """A short mission on named vehicles: take off to 4 m, a square at 6 m, land."""
+    """A short mission on named vehicles: take off to 3 m, a square at 3 m, land."""
     vehicles = ", ".join(f'"{u}"' for u in urls)
     path.write_text(
         f"""name = "field-small"
@@ -44,14 +44,14 @@ T = 0.1
 k_v = 0.3
 [[stage]]
 kind = "takeoff"
-altitude = 4.0
+altitude = 3.0
 timeout = 40.0
 [[stage]]
 kind = "formation"
 name = "square"
 shape = "square"
 spacing = 5.0
-altitude = 6.0
+altitude = 3.0
 tolerance = 0.5
 hold = 1.0
 timeout = 60.0
@@ -164,7 +164,7 @@ def test_second_flight_after_status_and_a_pause_completes(tmp_path):
             capture_output=True, text=True, timeout=60, cwd=ROOT,
         )
         assert status.returncode == 0 and f"{n} vehicles found" in status.stdout, status
-        time.sleep(10.0)  # > FS_GCS_TIMEOUT (5 s): every vehicle is in its GCS failsafe
+        time.sleep(7.0)  # > FS_GCS_TIMEOUT (5 s) + a 3 Hz check: all in their GCS failsafe
         refusals = [arm_refusal(base + i, i + 1) for i in range(n)]
         assert all(r == mav.MAV_RESULT_FAILED for r, _ in refusals), refusals
         assert all("Arm: GCS failsafe on" in texts for _, texts in refusals), refusals
