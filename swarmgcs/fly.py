@@ -20,6 +20,7 @@ from pathlib import Path
 from swarmgcs import mission as mission_mod
 from swarmgcs.clock import MissionClock, SimulatorClock
 from swarmgcs.flightlog import FlightLog
+from swarmgcs.ids import compact_ids
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.urls import Scheme, parse_urls
@@ -196,9 +197,32 @@ def _one_vehicle_each(urls: str) -> int | None:
     return None
 
 
-async def _wait_ready(gcs: GroundStation, expected: int | None) -> list[int]:
+def _capacity_bytes_s(urls: str, baud: int | None) -> float | None:
+    """Bytes/s the link carries: the serial links' baud rates (10 bits a byte), or the
+    mission's [link] baud for a radio behind UDP/TCP; None when unknown (a network)."""
+    if baud is not None:
+        return baud / 10.0
+    serial = [u.baud for u in parse_urls(urls) if u.scheme is Scheme.SERIAL]
+    return sum(serial) / 10.0 if serial else None
+
+
+def _ready_now(gcs: GroundStation) -> list[int]:
+    """Vehicles heard, not lost, with a position and a 3D fix."""
+    t = gcs.table
+    return [
+        s
+        for s, r in sorted(t.rows.items())
+        if not t.lost[r] and t.lat[r] == t.lat[r] and t.gps_fix[r] >= 3
+    ]
+
+
+async def _wait_ready(
+    gcs: GroundStation, expected: int | None, min_vehicles: int | None = None
+) -> list[int]:
     """The vehicles, once heard with a position and a fix. Refuses (FlyError) when separate
-    vehicles share a system id: their commands and telemetry would be mixed up."""
+    vehicles share a system id: their commands and telemetry would be mixed up. When fewer
+    than ``expected`` are ready in time, flies on with them if at least ``min_vehicles``
+    are (naming the missing ones), else refuses naming them."""
     waiting = asyncio.ensure_future(
         gcs.wait_ready(count=expected, timeout=READY_TIMEOUT_S, min_fix=3)
     )
@@ -213,7 +237,24 @@ async def _wait_ready(gcs: GroundStation, expected: int | None) -> list[int]:
     try:
         return waiting.result()
     except TimeoutError as exc:
-        raise FlyError(f"vehicles not ready: {exc}") from None
+        ids = _ready_now(gcs)
+        if expected is None or min_vehicles is None or len(ids) < min_vehicles:
+            need = f" ([swarm] min_vehicles is {min_vehicles})" if min_vehicles else ""
+            raise FlyError(f"vehicles not ready: {exc}{_missing(ids, expected)}{need}") from None
+        print(
+            f"{PROG}: warning: {len(ids)} of {expected} vehicles ready{_missing(ids, expected)}; "
+            f"flying with them ([swarm] min_vehicles is {min_vehicles})",
+            file=sys.stderr,
+        )
+        return ids
+
+
+def _missing(ids: list[int], expected: int | None) -> str:
+    """ "; missing 13, 17-20" when the ids heard are a subset of 1..expected."""
+    if expected is None or not ids or max(ids) > expected:
+        return ""
+    gone = sorted(set(range(1, expected + 1)) - set(ids))
+    return f"; missing {compact_ids(gone)}" if gone else ""
 
 
 async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
@@ -221,6 +262,10 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     # On the embedded SITL mission time is the simulator's own (it may not hold the
     # speed-up asked); real vehicles fly on the wall clock.
     clock = SimulatorClock(speedup) if sitl is not None else MissionClock(1.0)
+    shared = m.swarm.count or _one_vehicle_each(urls)
+    expected = m.sitl.count if sitl is not None else shared
+    capacity = _capacity_bytes_s(urls, m.link.baud)
+    plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity)
     gcs = GroundStation(
         urls,
         origin=origin,
@@ -229,17 +274,13 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         command_timeout=m.link.timeout,
         command_retries=m.link.retries,
         command_budget=m.link.budget,
-        stream_rates={
-            "GLOBAL_POSITION_INT": 1.0 / m.law.T * 2,
-            "SYS_STATUS": 1.0,
-            "GPS_RAW_INT": 1.0,
-            "EXTENDED_SYS_STATE": 2.0,
-        },
+        stream_rates=plan.rates,
     )
+    if plan.note:
+        print(f"{PROG}: {plan.note}")
     interrupted = False
     async with gcs:
-        expected = m.sitl.count if sitl is not None else _one_vehicle_each(urls)
-        ids = await _wait_ready(gcs, expected)
+        ids = await _wait_ready(gcs, expected, m.swarm.min_vehicles)
         if not ids:
             raise FlyError(f"no vehicle answered on {urls}")
         need = m.swarm.min_vehicles

@@ -15,6 +15,7 @@ Unknown keys and wrong types are refused with the file, the line and the key.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -41,6 +42,9 @@ class Swarm:
     origin: tuple[float, float, float] | None = None
     """(lat deg, lon deg, alt m AMSL) of the local ENU origin; default: the SITL home,
     or the first vehicle's home position."""
+    count: int | None = field(default=None, metadata={"min": 1})
+    """Vehicles to expect when a shared link (a radio, a udpin port) carries several;
+    default: one per udpout/tcp connection, or whoever answers on a shared link."""
     min_vehicles: int | None = field(default=None, metadata={"min": 1})
     """The fewest vehicles the mission flies on with when some do not answer a command
     (mode, arming, take-off); default: all of them."""
@@ -56,6 +60,9 @@ class LinkSettings:
     """Resends of a command (or parameter exchange) before its vehicle is reported."""
     budget: float = field(default=20.0, metadata={"positive": True})
     """s: the most time one command may take in all (resends back off 1.5x up to 3 s)."""
+    baud: int | None = field(default=None, metadata={"min": 1})
+    """bit/s of the radio when it sits behind UDP or TCP (serial links use their own baud
+    rate): with it the link budget is checked and streams are trimmed to fit."""
 
 
 @dataclass(frozen=True)
@@ -398,6 +405,128 @@ def link_budget_bytes_per_s(n: int, period_s: float) -> tuple[float, float]:
     up = n * setpoint / period_s + heartbeat
     down = n * (position / period_s + heartbeat + status)
     return up, down
+
+
+UNNEEDED_STREAMS = (
+    "ATTITUDE",
+    "VFR_HUD",
+    "RAW_IMU",
+    "SCALED_IMU2",
+    "SCALED_IMU3",
+    "SCALED_PRESSURE",
+    "SCALED_PRESSURE2",
+    "SYSTEM_TIME",
+    "POWER_STATUS",
+    "MEMINFO",
+    "NAV_CONTROLLER_OUTPUT",
+    "MISSION_CURRENT",
+    "SERVO_OUTPUT_RAW",
+    "RC_CHANNELS",
+    "RC_CHANNELS_RAW",
+    "AHRS",
+    "AHRS2",
+    "EKF_STATUS_REPORT",
+    "VIBRATION",
+    "BATTERY_STATUS",
+    "LOCAL_POSITION_NED",
+    "POSITION_TARGET_GLOBAL_INT",
+    "TERRAIN_REPORT",
+    "ESC_TELEMETRY_1_TO_4",
+)
+"""What an ArduPilot vehicle streams by default that the mission never reads."""
+
+
+@dataclass(frozen=True)
+class StreamPlan:
+    """The telemetry the ground station asks each vehicle for, and why."""
+
+    rates: dict[str, float]
+    """Message -> Hz (0: turned off)."""
+    tight: bool
+    """The link's capacity is short of what the default plan needs."""
+    note: str
+    """One line for the operator: capacity, need, what was set."""
+
+
+@functools.cache
+def _frame_bytes() -> dict[str, int]:
+    """Bytes on the wire of each message the ground station asks for (MAVLink 2, unsigned,
+    representative values: MAVLink 2 trims trailing zeros, so zeros would undercount)."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    mav.WIRE_PROTOCOL_VERSION = "2.0"
+    msgs = {
+        "HEARTBEAT": mavlink.MAVLink_heartbeat_message(2, 3, 0x81, 4, 4, 3),
+        "GLOBAL_POSITION_INT": mavlink.MAVLink_global_position_int_message(
+            12345, 473977420, 85455940, 518000, 30000, 150, -200, 10, 9000
+        ),
+        "SYS_STATUS": mavlink.MAVLink_sys_status_message(
+            0x3F, 0x3F, 0x3F, 250, 11800, 1200, 87, 0, 0, 0, 0, 0, 0
+        ),
+        "GPS_RAW_INT": mavlink.MAVLink_gps_raw_int_message(
+            12345678, 3, 473977420, 85455940, 518000, 90, 120, 30, 9000, 14
+        ),
+        "EXTENDED_SYS_STATE": mavlink.MAVLink_extended_sys_state_message(0, 2),
+    }
+    return {name: len(m.pack(mav)) for name, m in msgs.items()}
+
+
+def stream_bytes_per_s(n: int, rates: dict[str, float]) -> float:
+    """Bytes/s ``n`` vehicles send down when each streams ``rates`` (plus its 1 Hz
+    HEARTBEAT); a message the ground station does not know the size of counts 40 bytes."""
+    size = _frame_bytes()
+    per = size["HEARTBEAT"] + sum(size.get(k, 40) * r for k, r in rates.items() if r > 0)
+    return n * per
+
+
+def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> StreamPlan:
+    """The streams for ``n`` vehicles at T = ``period_s`` over a link that carries
+    ``capacity_bytes_s`` (None: unknown, a LAN or loopback). The default asks for position
+    at 2/T and status at 1-2 Hz. When that does not fit in 80 % of the capacity, position
+    drops to 1/T, the status messages to 0.5 Hz, and every default stream the mission does
+    not read is turned off; if even that does not fit, the note says which T would."""
+    rich = {
+        "GLOBAL_POSITION_INT": 2.0 / period_s,
+        "SYS_STATUS": 1.0,
+        "GPS_RAW_INT": 1.0,
+        "EXTENDED_SYS_STATE": 2.0,
+    }
+    if capacity_bytes_s is None:
+        return StreamPlan(rich, False, "")
+    usable = 0.8 * capacity_bytes_s
+    down = stream_bytes_per_s(n, rich)
+    if down <= usable:
+        return StreamPlan(
+            rich, False, f"link budget: {down / 1000:.1f} of {usable / 1000:.1f} kB/s"
+        )
+    lean = {
+        "GLOBAL_POSITION_INT": 1.0 / period_s,
+        "SYS_STATUS": 0.5,
+        "GPS_RAW_INT": 0.5,
+        "EXTENDED_SYS_STATE": 0.5,
+        **{name: 0.0 for name in UNNEEDED_STREAMS},
+    }
+    up, _ = link_budget_bytes_per_s(n, period_s)
+    need = max(up, stream_bytes_per_s(n, lean))
+    note = (
+        f"link budget tight: {n} vehicles at T = {period_s:g} s need {need / 1000:.1f} kB/s "
+        f"of {usable / 1000:.1f} usable: position asked at {1.0 / period_s:g} Hz, status "
+        f"at 0.5 Hz, {len(UNNEEDED_STREAMS)} unneeded streams turned off"
+    )
+    if need > usable:
+        t = period_s
+        while (
+            t < 60.0
+            and max(
+                link_budget_bytes_per_s(n, t)[0],
+                stream_bytes_per_s(n, {**lean, "GLOBAL_POSITION_INT": 1.0 / t}),
+            )
+            > usable
+        ):
+            t *= 1.25
+        note += f"; still too much: T = {t:.2g} s would fit"
+    return StreamPlan(lean, True, note)
 
 
 def describe_budget(n: int, period_s: float) -> str:

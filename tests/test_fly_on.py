@@ -90,3 +90,22 @@ def test_by_default_every_vehicle_is_needed_and_nobody_is_left_in_the_air(tmp_pa
     assert summary["stages"] == [] or not summary["stages"][0]["completed"]
     assert not sim.fleet.armed.any()
     assert np.all(sim.world.position_enu[:, 2] < 0.05)
+
+
+def test_fewer_vehicles_than_expected_fly_only_if_min_vehicles_allow(capsys):
+    """Five expected on a shared link, four answer: with min_vehicles = 4 the mission
+    starts with them and names the missing one; with 5 it refuses, naming it too."""
+    import pytest
+
+    from swarmgcs import fly as fly_mod
+
+    async def ready(min_vehicles):
+        sim = InProcessSitl.build(4, home=(47.397742, 8.545594, 488.0), layout="grid")
+        async with GroundStation(origin=(47.397742, 8.545594, 488.0)) as gcs, flying(sim, gcs):
+            return await fly_mod._wait_ready(gcs, 5, min_vehicles)
+
+    assert run_virtual(ready(4), timeout=120) == [1, 2, 3, 4]
+    err = capsys.readouterr().err
+    assert "4 of 5 vehicles ready; missing 5; flying with them" in err
+    with pytest.raises(fly_mod.FlyError, match=r"missing 5 \(\[swarm\] min_vehicles is 5\)"):
+        run_virtual(ready(5), timeout=120)

@@ -138,3 +138,25 @@ def test_docs_name_every_mission_key():
     for cls in classes:
         for f in dataclasses.fields(cls):
             assert f"`{toml_key(f)}`" in text, f"{cls.__name__}.{toml_key(f)}"
+
+
+def test_a_tight_radio_gets_only_the_streams_the_mission_reads():
+    rich = mission.plan_streams(20, 0.1, None)
+    assert not rich.tight and rich.rates["GLOBAL_POSITION_INT"] == 20.0 and rich.note == ""
+    lan = mission.plan_streams(20, 0.1, 10e6)
+    assert not lan.tight and lan.rates == rich.rates
+    radio = 57600 / 10  # a SiK radio: 5.76 kB/s
+    lean = mission.plan_streams(20, 0.5, radio)
+    assert lean.tight and lean.rates["GLOBAL_POSITION_INT"] == 2.0
+    assert lean.rates["SYS_STATUS"] == 0.5 and lean.rates["ATTITUDE"] == 0.0
+    assert sum(1 for r in lean.rates.values() if r == 0.0) == len(mission.UNNEEDED_STREAMS)
+    assert mission.stream_bytes_per_s(20, lean.rates) <= 0.8 * radio
+    assert "still too much" not in lean.note and "20 vehicles at T = 0.5 s" in lean.note
+    # at T = 0.1 s twenty vehicles cannot fit: the note says which T would
+    fast = mission.plan_streams(20, 0.1, radio)
+    assert fast.tight and "still too much: T = " in fast.note
+    t_fit = float(fast.note.rsplit("T = ", 1)[1].split(" s")[0])
+    assert 0.3 < t_fit < 1.0
+    assert mission.stream_bytes_per_s(20, {**fast.rates, "GLOBAL_POSITION_INT": 1 / t_fit}) <= (
+        0.8 * radio
+    )
