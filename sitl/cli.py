@@ -21,8 +21,10 @@ from pathlib import Path
 
 import numpy as np
 
+from sitl import impair
 from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
+from sitl.gpserror import DEFAULT_TIME_CONSTANT_S, Glitch, PositionError, Wander
 from sitl.params import AirframeError, load_airframe
 from sitl.paramstore import ParamStore, StateError
 from sitl.paramtable import PARAM_INDEX, PARAMS
@@ -35,6 +37,7 @@ from sitl.server import (
     VehiclePorts,
     parse_udp_url,
 )
+from sitl.truthlog import TruthLog
 from sitl.vehicle import Fleet
 from sitl.world import World
 
@@ -89,10 +92,186 @@ def _non_negative(text: str) -> float:
     return v
 
 
+def _fraction(text: str) -> float:
+    v = _non_negative(text)
+    if v > 1:
+        raise argparse.ArgumentTypeError(f"'{text}' must be from 0 to 1")
+    return v
+
+
+def _at_least_one(text: str) -> float:
+    v = _positive(text)
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"'{text}' must be 1 or more")
+    return v
+
+
+def _whole_positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a whole number") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"'{text}' must be 1 or more")
+    return v
+
+
+def _link_rule(text: str) -> impair.LinkRule:
+    try:
+        return impair.parse_link_spec(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def _glitch(text: str) -> Glitch:
+    try:
+        return Glitch.parse(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+LINK_HELP = """\
+Each vehicle's link, both directions unless a --link-spec says otherwise: "down" is
+vehicle -> ground station (telemetry, ACKs), "up" ground station -> vehicle (commands,
+setpoints). Applied per datagram (TCP: per write out, per read in, never reordered):
+duplicated, queued for the --baud radio, lost, then delayed; a delayed datagram goes out
+(or is handled) at the first 10 ms tick at or after its due time. All times are simulated
+time; every draw comes from --seed. The counters are printed at exit.
+
+--link-spec [VEHICLES:][DIRECTION:]KEY=VALUE[,KEY=VALUE...] (repeatable, applied in order
+over the options above, a later one wins): VEHICLES all (default), 3, 1-4 or 2,5-7
+(vehicle numbers as the start-up lines print them); DIRECTION down, up or both (default);
+KEY one of loss, loss-burst, latency-ms, jitter-ms, jitter-dist, duplicate, baud,
+queue-bytes (as the options; "_" for "-" also accepted). E.g. --link-spec
+down:latency-ms=150,jitter-ms=40  --link-spec 3:loss=0.3,loss-burst=8"""
+
+GPS_HELP = """\
+The error of the position the vehicles report (GLOBAL_POSITION_INT, GPS_RAW_INT,
+LOCAL_POSITION_NED); the simulated truth, and the --truth-log, do not move."""
+
+
+def _add_field_arguments(p: argparse.ArgumentParser) -> None:
+    """The field conditions: link impairments, the reported position's error, the truth log."""
+    g = p.add_argument_group("link impairments (off by default)", LINK_HELP)
+    g.add_argument(
+        "--loss",
+        type=_fraction,
+        default=0.0,
+        metavar="P",
+        help="mean fraction of datagrams lost, 0..1 (default 0)",
+    )
+    g.add_argument(
+        "--loss-burst",
+        type=_at_least_one,
+        default=1.0,
+        metavar="N",
+        help="mean length, in datagrams, of a run of lost datagrams (Gilbert-Elliott: a "
+        "good state that loses nothing, a bad one that loses all); up to 1/(1-P), and so "
+        "the default 1, means independent losses",
+    )
+    g.add_argument(
+        "--latency-ms",
+        type=_non_negative,
+        default=0.0,
+        metavar="MS",
+        help="mean one-way delay, ms (default 0)",
+    )
+    g.add_argument(
+        "--jitter-ms",
+        type=_non_negative,
+        default=0.0,
+        metavar="MS",
+        help="spread of the delay, ms: uniform within +-MS of the latency, or the standard "
+        "deviation of a normal; never below 0; reorders datagrams (default 0)",
+    )
+    g.add_argument(
+        "--jitter-dist",
+        choices=impair.JITTER_DISTRIBUTIONS,
+        default="uniform",
+        help="the jitter's distribution (default %(default)s)",
+    )
+    g.add_argument(
+        "--duplicate",
+        type=_fraction,
+        default=0.0,
+        metavar="P",
+        help="fraction of datagrams delivered twice, 0..1; the copy has its own queue "
+        "slot, loss and delay (default 0)",
+    )
+    g.add_argument(
+        "--baud",
+        type=_non_negative,
+        default=0.0,
+        metavar="B",
+        help="a serial radio of B bit/s, so B/10 bytes/s (8N1; 57600 -> 5760 B/s), sending "
+        "one datagram after another; 0: no limit (default 0)",
+    )
+    g.add_argument(
+        "--queue-bytes",
+        type=_whole_positive,
+        default=impair.DEFAULT_QUEUE_BYTES,
+        metavar="N",
+        help="bytes that may wait for the --baud radio (the one on the air included); a "
+        "datagram that does not fit is dropped (default %(default)s)",
+    )
+    g.add_argument(
+        "--link-spec",
+        type=_link_rule,
+        action="append",
+        default=[],
+        metavar="SPEC",
+        help="per-direction or per-vehicle settings, see above (repeatable)",
+    )
+    g = p.add_argument_group("reported position (off by default)", GPS_HELP)
+    g.add_argument(
+        "--gps-wander",
+        type=_non_negative,
+        default=0.0,
+        metavar="M",
+        help="EKF-like wander of the reported horizontal position: east and north each a "
+        "Gauss-Markov random walk of standard deviation M metres (default 0: none)",
+    )
+    g.add_argument(
+        "--gps-wander-tau",
+        type=_positive,
+        default=DEFAULT_TIME_CONSTANT_S,
+        metavar="S",
+        help="correlation time of the wander, simulated s (default %(default)g)",
+    )
+    g.add_argument(
+        "--gps-white",
+        type=_non_negative,
+        default=0.0,
+        metavar="M",
+        help="white noise on each report, standard deviation M metres east and north "
+        "each (default 0)",
+    )
+    g.add_argument(
+        "--gps-glitch",
+        type=_glitch,
+        action="append",
+        default=[],
+        metavar="V:T0:T1:N,E,U",
+        help="vehicles V (3, 1-4, 2,5-7 or all) report a position offset N m north, E m "
+        "east, U m up from simulated time T0 s (included) to T1 s (not); e.g. "
+        "3:20:23:200,0,0; glitches that overlap add up (repeatable)",
+    )
+    g = p.add_argument_group("truth")
+    g.add_argument(
+        "--truth-log",
+        default=None,
+        metavar="FILE",
+        help="write every vehicle's true position at 10 Hz of simulated time as CSV "
+        "(t_s,sysid,lat,lon,alt_m,east_m,north_m,up_m; ENU in m from --home, lat/lon in "
+        "deg, alt in m AMSL), flushed at least once a wall second",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Simulated ArduPilot Copter vehicles (GUIDED, RTL, LAND, ...) on MAVLink/UDP.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--count", type=int, required=True, help="number of vehicles")
     p.add_argument(
@@ -180,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="print the achieved speed every S wall seconds (0: never)",
     )
     p.add_argument("--profile", default=None, help=argparse.SUPPRESS)
+    _add_field_arguments(p)
     return p
 
 
@@ -240,6 +420,8 @@ class Sim:
     ltp: LocalTangentPlane
     store: ParamStore | None = None
     """The --state-dir parameters, if any."""
+    truth: TruthLog | None = None
+    """The --truth-log, if any."""
 
 
 def system_ids(count: int) -> list[int]:
@@ -293,8 +475,56 @@ def build(args: argparse.Namespace) -> Sim:
     fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time())
     if store is not None:
         _restore(fleet, store, saved)
-    server = Server(fleet, _link(fleet, args), speedup=args.speedup)
-    return Sim(world, fleet, server, ltp, store)
+    impairment, position_error = field_conditions(args, args.count)
+    fleet.telemetry.position_error = position_error
+    link = _link(fleet, args)
+    link.impair = impairment
+    server = Server(fleet, link, speedup=args.speedup)
+    truth = None
+    if args.truth_log is not None:
+        try:
+            truth = TruthLog(args.truth_log, world, ltp, sysids)
+        except OSError as exc:
+            link.close()
+            raise UsageError(f"--truth-log {args.truth_log}: {exc.strerror or exc}") from None
+        server.after_tick.append(truth.tick)
+    return Sim(world, fleet, server, ltp, store, truth)
+
+
+def link_base(args: argparse.Namespace) -> impair.ChannelSpec:
+    """The link settings of the flat options (--loss ... --queue-bytes)."""
+    try:
+        return impair.ChannelSpec(
+            loss=args.loss,
+            loss_burst=args.loss_burst,
+            latency_ms=args.latency_ms,
+            jitter_ms=args.jitter_ms,
+            jitter_dist=args.jitter_dist,
+            duplicate=args.duplicate,
+            baud=args.baud,
+            queue_bytes=args.queue_bytes,
+        )
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+
+
+def field_conditions(
+    args: argparse.Namespace, count: int
+) -> tuple[impair.Impairment | None, PositionError | None]:
+    """The link impairments and the reported position's error the options ask for
+    (None, None by default: the links and the telemetry are then exactly as without).
+    Raises UsageError naming the option at fault."""
+    try:
+        down, up = impair.channel_specs(count, link_base(args), args.link_spec)
+    except ValueError as exc:
+        raise UsageError(f"--link-spec {exc}") from None
+    impairment = impair.Impairment.build(down, up, seed=args.seed, fifo=args.tcp)
+    wander = Wander(args.gps_wander, args.gps_wander_tau, args.gps_white)
+    try:
+        error = PositionError(count, wander=wander, glitches=args.gps_glitch, seed=args.seed)
+    except ValueError as exc:
+        raise UsageError(f"--gps-glitch: {exc}") from None
+    return impairment, error if error.active else None
 
 
 def _link(fleet: Fleet, args: argparse.Namespace) -> Link:
@@ -361,6 +591,8 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
         f"seed {args.seed}, speedup {args.speedup:g}{kept}",
         flush=False,
     )
+    for line in field_lines(sim, args):
+        print(f"{PROG}: {line}")
     link = sim.server.link
     lines = []
     for i in range(sim.fleet.n):
@@ -376,6 +608,62 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
         print(f"{PROG}: ready on {where}, Ctrl-C to stop", flush=True)
     else:
         print(f"{PROG}: ready, Ctrl-C to stop", flush=True)
+
+
+def field_lines(sim: Sim, args: argparse.Namespace) -> list[str]:
+    """The start-up lines of the field conditions in force (none by default)."""
+    out = []
+    imp = sim.server.link.impair
+    if imp is not None:
+        for d, label in ((imp.down, "vehicle->gcs (down)"), (imp.up, "gcs->vehicle (up)")):
+            kinds: dict[str, list[int]] = {}
+            for i, spec in enumerate(d.specs):
+                kinds.setdefault(spec.describe(), []).append(i + 1)
+            if len(kinds) == 1:
+                out.append(f"link {label}: {next(iter(kinds))}")
+            else:
+                for text, vehicles in kinds.items():
+                    out.append(f"link {label} vehicles {_ranges(vehicles)}: {text}")
+    pe = sim.fleet.telemetry.position_error
+    if pe is not None:
+        if pe.wander is not None:
+            w = pe.wander
+            out.append(
+                f"reported position wanders: {w.sigma_m:g} m per axis east and north, "
+                f"tau {w.time_constant_s:g} s, white {w.white_m:g} m"
+            )
+        for g in pe.glitches:
+            who = "all" if g.vehicles is None else _ranges(sorted(g.vehicles))
+            out.append(
+                f"gps glitch: vehicles {who} from {g.start_s:g} s to {g.end_s:g} s: "
+                f"{g.north_m:g} m north, {g.east_m:g} m east, {g.up_m:g} m up"
+            )
+    if sim.truth is not None:
+        out.append(f"truth log {sim.truth.path} at {1.0 / sim.truth.period_s:g} Hz")
+    return out
+
+
+def _ranges(numbers: list[int]) -> str:
+    """[1, 2, 3, 5] -> '1-3,5'."""
+    out, start, prev = [], None, None
+    for v in [*numbers, None]:
+        if start is not None and (v is None or v != prev + 1):
+            out.append(f"{start}" if start == prev else f"{start}-{prev}")
+            start = None
+        if start is None:
+            start = v
+        prev = v
+    return ",".join(out)
+
+
+def field_summary(sim: Sim) -> list[str]:
+    """The exit lines of the field conditions (the impairments' counters, the truth log)."""
+    out = []
+    if sim.server.link.impair is not None:
+        out += sim.server.link.impair.summary_lines()
+    if sim.truth is not None:
+        out.append(f"truth log {sim.truth.path}: {sim.truth.rows} rows")
+    return out
 
 
 def _summary(sim: Sim) -> str:
@@ -499,13 +787,19 @@ def main(argv: list[str] | None = None) -> int:
                 serve()
         else:
             serve()
-        print(_summary(sim), flush=True)
+        if sim.truth is not None:
+            sim.truth.close()
+        print(_summary(sim), flush=not field_summary(sim))
+        for line in field_summary(sim):
+            print(f"{PROG}: {line}", flush=True)
         return 0
     except Exception as exc:  # never a traceback on the terminal
         print(f"{PROG}: error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return 1
     finally:
         sim.server.link.close()
+        if sim.truth is not None:
+            sim.truth.close()
         signal.set_wakeup_fd(-1)
         os.close(wake_r)
         os.close(wake_w)

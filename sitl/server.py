@@ -21,14 +21,20 @@ One process, one thread, one ``select.epoll`` loop:
   a frame split across reads is reassembled. A socket is read at most
   ``MAX_BURST`` times per round, so a flood on one vehicle cannot starve the
   others or the clock.
+* **Field conditions.** With ``Link.impair`` set (``--loss``, ``--latency-ms``, ...:
+  :mod:`sitl.impair`), each datagram in and out passes its vehicle's impaired channel
+  for its direction; what is not due at once waits in that direction's heap and is
+  handled (in) or sent (out) at the first tick at or after its due time
+  (:meth:`Link.tick`). Without it nothing on the path changes.
 * **Clock.** Simulated time advances in ticks of ``tick_s`` (10 ms: four 400 Hz
   physics steps), against an absolute wall-clock deadline ``t0 + k tick_s /
   speedup`` that does not drift. Each tick: queued guided targets become
   setpoints, the world steps, the vehicles' mode logic runs, due telemetry is
   encoded, and every vehicle's outbox goes out as one datagram (more if it is
-  long), or one TCP write. If the process cannot keep up it runs as fast as it can; after
-  ``max_lag_s`` behind it stops trying to catch up (simulated time then runs
-  slower than asked; :class:`Stats` says by how much).
+  long), or one TCP write; then the ``after_tick`` hooks run (the truth log).
+  If the process cannot keep up it runs as fast as it can; after ``max_lag_s``
+  behind it stops trying to catch up (simulated time then runs slower than asked;
+  :class:`Stats` says by how much).
 
 Why epoll and not asyncio: with a thousand sockets, asyncio's datagram
 transports cost a callback, a handle object and a single ``recvfrom`` per
@@ -53,6 +59,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl.impair import Impairment
 from sitl.vehicle import Fleet
 
 MAX_DATAGRAM = 1400
@@ -195,11 +202,21 @@ class LinkStats:
 
 
 class Link:
-    """What the server needs of a transport."""
+    """What the server needs of a transport.
+
+    With :attr:`impair` set (``--loss``, ``--latency-ms``, ... : :mod:`sitl.impair`),
+    every datagram in and out goes through its vehicle's impaired channel: what is due
+    at once is handled or sent at once, the rest waits in the impairment's heaps until
+    the first tick at or after its due time (:meth:`tick`). The impairment works on
+    payloads it does not look into; each link gives its own to :meth:`_deliver` (in)
+    and :meth:`_emit` (out).
+    """
 
     stats: LinkStats
     kind = "udp"
     """The transport, for the start-up and summary lines."""
+    impair: Impairment | None = None
+    """The field conditions of every vehicle's link; None: perfect links."""
 
     def filenos(self) -> list[int]:
         """The sockets to poll from the start."""
@@ -215,6 +232,28 @@ class Link:
 
     def flush(self) -> None:
         """Send every vehicle's waiting frames."""
+        raise NotImplementedError
+
+    def tick(self, now: float) -> None:
+        """The server's tick at simulated time ``now``: the impaired inbound datagrams now
+        due are handled, every vehicle's waiting frames sent, then the impaired outbound
+        datagrams now due go out."""
+        imp = self.impair
+        if imp is None:
+            self.flush()
+            return
+        for row, payload in imp.up.due(now):
+            self._deliver(row, payload)
+        self.flush()
+        for row, payload in imp.down.due(now):
+            self._emit(row, payload)
+
+    def _deliver(self, row: int, payload) -> None:
+        """An impaired inbound payload of vehicle ``row`` arrives (links with impairments)."""
+        raise NotImplementedError
+
+    def _emit(self, row: int, payload) -> None:
+        """An impaired outbound payload of vehicle ``row`` goes out (links with impairments)."""
         raise NotImplementedError
 
     def close(self) -> None:
@@ -273,26 +312,48 @@ class VehiclePorts(Link):
             stats.datagrams_in += 1
             stats.bytes_in += len(data)
             self.peer[i] = addr
+            if self.impair is not None:
+                for _ in range(self.impair.up.submit(fleet.world.time_s, i, data, len(data))):
+                    self._deliver(i, data)
+                continue
             msgs, bad = parse_datagram(parser, data)
             if bad:
                 fleet.counters["rx_bad"][i] += bad
             for m in msgs:
                 _handle(fleet, i, m)
 
+    def _deliver(self, row: int, payload: bytes) -> None:
+        msgs, bad = parse_datagram(self.parsers[row], payload)
+        if bad:
+            self.fleet.counters["rx_bad"][row] += bad
+        for m in msgs:
+            _handle(self.fleet, row, m)
+
     def flush(self) -> None:
         fleet = self.fleet
+        imp = self.impair
         for i in fleet.dirty:
             box = fleet.outbox[i].frames
             peer = self.peer[i]
             if peer is not None:
                 sock = self.socks[i]
-                if len(box) == 1:
+                if imp is not None:
+                    now = fleet.world.time_s
+                    for d in box if len(box) == 1 else _pack(box):
+                        for _ in range(imp.down.submit(now, i, d, len(d))):
+                            self._sendto(sock, d, peer)
+                elif len(box) == 1:
                     self._sendto(sock, box[0], peer)
                 else:
                     for d in _pack(box):
                         self._sendto(sock, d, peer)
             box.clear()
         fleet.dirty.clear()
+
+    def _emit(self, row: int, payload: bytes) -> None:
+        peer = self.peer[row]
+        if peer is not None:
+            self._sendto(self.socks[row], payload, peer)
 
     def close(self) -> None:
         for s in self.socks:
@@ -310,6 +371,10 @@ class TcpVehiclePorts(Link):
     Outbound frames of a tick go out in one write; what the socket does not
     take waits (at most MAX_TCP_PENDING bytes, then whole new frames are dropped,
     so the stream always stays made of whole frames) and is retried each flush.
+
+    Impaired (:attr:`Link.impair`, built ``fifo``): a "datagram" is one read in and one
+    tick's frames out; a stream keeps its order, so jitter delays but never reorders,
+    and a chunk still due for a client that has since been replaced is dropped.
     """
 
     kind = "tcp"
@@ -326,6 +391,8 @@ class TcpVehiclePorts(Link):
         """Per vehicle: bytes of whole frames its client has not taken yet."""
         self.backlog: set[int] = set()
         """Rows with pending bytes."""
+        self.generation = [0] * fleet.n
+        """Per vehicle: clients accepted so far (an impaired chunk belongs to one)."""
         self.poller: select.epoll | None = None
         self.listeners: list[socket.socket] = []
         try:
@@ -378,6 +445,7 @@ class TcpVehiclePorts(Link):
         self.clients[i] = conn
         self.row_of_client[conn.fileno()] = i
         self.parsers[i] = _parser()
+        self.generation[i] += 1
         self.stats.connections += 1
         if self.poller is not None:
             self.poller.register(conn.fileno(), select.EPOLLIN)
@@ -398,11 +466,27 @@ class TcpVehiclePorts(Link):
                 return
             stats.datagrams_in += 1
             stats.bytes_in += len(data)
+            if self.impair is not None:
+                chunk = (self.generation[i], data)
+                for _ in range(self.impair.up.submit(fleet.world.time_s, i, chunk, len(data))):
+                    self._deliver(i, chunk)
+                continue
             msgs, bad = parse_stream(parser, data)
             if bad:
                 fleet.counters["rx_bad"][i] += bad
             for m in msgs:
                 _handle(fleet, i, m)
+
+    def _deliver(self, row: int, payload: tuple[int, bytes]) -> None:
+        generation, data = payload
+        parser = self.parsers[row]
+        if parser is None or generation != self.generation[row]:
+            return  # that client is gone
+        msgs, bad = parse_stream(parser, data)
+        if bad:
+            self.fleet.counters["rx_bad"][row] += bad
+        for m in msgs:
+            _handle(self.fleet, row, m)
 
     def _drop(self, i: int) -> None:
         """Close vehicle i's client, if it has one; the vehicle waits for the next."""
@@ -422,14 +506,29 @@ class TcpVehiclePorts(Link):
 
     def flush(self) -> None:
         fleet = self.fleet
+        imp = self.impair
         for i in fleet.dirty:
             box = fleet.outbox[i].frames
             if self.clients[i] is not None:
-                self._queue(i, box)
+                if imp is None:
+                    self._queue(i, box)
+                else:
+                    chunk = (self.generation[i], tuple(box))
+                    size = sum(len(fr) for fr in box)
+                    for _ in range(imp.down.submit(fleet.world.time_s, i, chunk, size)):
+                        self._queue(i, box)
             box.clear()
         fleet.dirty.clear()
         for i in list(self.backlog):
             self._write(i)
+
+    def _emit(self, row: int, payload: tuple[int, tuple[bytes, ...]]) -> None:
+        generation, frames = payload
+        if self.clients[row] is None or generation != self.generation[row]:
+            return  # that client is gone
+        self._queue(row, frames)
+        if row in self.backlog:
+            self._write(row)
 
     def _queue(self, i: int, frames: list[bytes]) -> None:
         """Append whole frames to vehicle i's pending bytes, while they fit."""
@@ -472,6 +571,11 @@ class SharedPort(Link):
 
     ``udpout:HOST:PORT``: send everything to that address (the GCS listens there).
     ``udpin:HOST:PORT``: listen there; send to whoever wrote last.
+
+    Impaired (:attr:`Link.impair`), every vehicle still has its own link, as behind its
+    own radio: each tick's frames are packed into datagrams per vehicle, and an inbound
+    datagram reaches each vehicle it addresses (every vehicle, for a broadcast) through
+    that vehicle's channel, as the messages for it.
     """
 
     def __init__(self, fleet: Fleet, url: str) -> None:
@@ -514,6 +618,9 @@ class SharedPort(Link):
             msgs, bad = parse_datagram(self.parser, data)
             if bad:
                 fleet.counters["rx_bad"][0] += bad
+            if self.impair is not None:
+                self._route_impaired(msgs, len(data))
+                continue
             for m in msgs:
                 self._route(m)
 
@@ -533,9 +640,38 @@ class SharedPort(Link):
             for i in range(fleet.n):
                 _handle(fleet, i, m)
 
+    def _route_impaired(self, msgs: list, nbytes: int) -> None:
+        """One datagram's messages, grouped by the vehicle they are for, each group offered
+        to that vehicle's inbound channel (a datagram of ``nbytes``)."""
+        fleet = self.fleet
+        groups: dict[int, list] = {}
+        for m in msgs:
+            target = getattr(m, "target_system", None)
+            if target:
+                i = self.row_of_sysid.get(target)
+                if i is None:
+                    self.stats.misaddressed += 1
+                else:
+                    groups.setdefault(i, []).append(m)
+            else:
+                for i in range(fleet.n):
+                    groups.setdefault(i, []).append(m)
+        now = fleet.world.time_s
+        for i, group in groups.items():
+            payload = tuple(group)
+            for _ in range(self.impair.up.submit(now, i, payload, nbytes)):
+                self._deliver(i, payload)
+
+    def _deliver(self, row: int, payload: tuple) -> None:
+        for m in payload:
+            _handle(self.fleet, row, m)
+
     def flush(self) -> None:
         fleet = self.fleet
         if not fleet.dirty:
+            return
+        if self.impair is not None:
+            self._flush_impaired()
             return
         frames: list[bytes] = []
         for i in fleet.dirty:
@@ -546,6 +682,23 @@ class SharedPort(Link):
         if self.peer is not None:
             for d in _pack(frames):
                 self._sendto(self.sock, d, self.peer)
+
+    def _flush_impaired(self) -> None:
+        """Each vehicle's frames in datagrams of their own, through its outbound channel."""
+        fleet, down, peer = self.fleet, self.impair.down, self.peer
+        now = fleet.world.time_s
+        for i in fleet.dirty:
+            box = fleet.outbox[i].frames
+            if peer is not None:
+                for d in _pack(box):
+                    for _ in range(down.submit(now, i, d, len(d))):
+                        self._sendto(self.sock, d, peer)
+            box.clear()
+        fleet.dirty.clear()
+
+    def _emit(self, row: int, payload: bytes) -> None:
+        if self.peer is not None:
+            self._sendto(self.sock, payload, self.peer)
 
     def close(self) -> None:
         self.sock.close()
@@ -615,15 +768,20 @@ class Server:
         self.clock = clock
         self.cpu_clock = cpu_clock
         self.stats = Stats()
+        self.after_tick: list[Callable[[float], object]] = []
+        """Called with the simulated time after every tick (the --truth-log)."""
 
     def tick(self) -> None:
         """Advance simulated time by one tick and send what is due."""
         fleet = self.fleet
         fleet.guided.apply()
         fleet.world.step(self.steps_per_tick)
+        now = fleet.world.time_s
         fleet.tick(self.tick_s)
-        fleet.telemetry.tick(fleet.world.time_s)
-        self.link.flush()
+        fleet.telemetry.tick(now)
+        self.link.tick(now)
+        for hook in self.after_tick:
+            hook(now)
 
     def run(
         self,

@@ -33,6 +33,7 @@ from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
 
 if TYPE_CHECKING:
     from sitl.geodesy import LocalTangentPlane
+    from sitl.gpserror import PositionError
     from sitl.state import VehicleStates
     from sitl.world import World
 
@@ -182,6 +183,9 @@ class Telemetry:
         """s: the earliest next_due of all (tick does nothing before it)."""
         self.sent = np.zeros(len(STREAMS), dtype=np.int64)
         """Messages sent per stream, all vehicles (for the benchmark and the summary)."""
+        self.position_error: PositionError | None = None
+        """The error of the reported position (--gps-wander, --gps-glitch), added to the
+        truth in GLOBAL_POSITION_INT, GPS_RAW_INT and LOCAL_POSITION_NED; None: none."""
 
     # ---- rates ----------------------------------------------------------------------------
     def set_interval(self, i: int, msg_id: int, interval_us: float) -> int:
@@ -304,10 +308,16 @@ class Telemetry:
             self._fix_time = self._fix_tick = now
         return self._fix
 
+    def _reported(self, rows: np.ndarray, pos: np.ndarray, now: float) -> np.ndarray:
+        """(K, 3) m, ENU: positions ``pos`` of ``rows`` as the vehicles report them."""
+        if self.position_error is None:
+            return pos
+        return pos + self.position_error.offset_enu(now)[rows]
+
     def _gps_raw_int(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
         pos, vel = self._gps(now)
-        pos, vel = pos[rows], vel[rows]
+        pos, vel = self._reported(rows, pos[rows], now), vel[rows]
         ok = vs.gps_ok()[rows]
         lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         speed = np.hypot(vel[:, 0], vel[:, 1])
@@ -343,7 +353,7 @@ class Telemetry:
     def _global_position_int(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
         w = self.world
-        pos, vel = w.position_enu[rows], w.velocity_enu[rows]
+        pos, vel = self._reported(rows, w.position_enu[rows], now), w.velocity_enu[rows]
         lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         hdg = np.degrees(yaw_ned(w.euler[rows, 2])) % 360.0
         lat_i = _ints(lat * 1e7, -900000000, 900000000)
@@ -363,7 +373,7 @@ class Telemetry:
     def _local_position_ned(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
         w = self.world
-        d = w.position_enu[rows] - vs.origin_enu[rows]
+        d = self._reported(rows, w.position_enu[rows], now) - vs.origin_enu[rows]
         v = w.velocity_enu[rows]
         ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2], v[:, 1], v[:, 0], -v[:, 2]]))
         t_ms = int(now * 1e3) & 0xFFFFFFFF
