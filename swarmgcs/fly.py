@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime as dt
+import math
 import signal
 import subprocess
 import sys
@@ -89,7 +90,9 @@ def _die_with_parent() -> None:
 class EmbeddedSitl:
     """The bundled simulator in a child process (``python -m sitl``)."""
 
-    def __init__(self, m: mission_mod.Mission, speedup: float) -> None:
+    def __init__(
+        self, m: mission_mod.Mission, speedup: float, truth_log: Path | None = None
+    ) -> None:
         s = m.sitl
         self.count = s.count
         self.base_port = _free_udp_block(s.base_port, s.count)
@@ -116,7 +119,16 @@ class EmbeddedSitl:
             str(speedup),
             "--airframe",
             s.airframe,
+            *s.link.argv(),
         ]
+        for g in s.glitch:
+            self.argv += ["--gps-glitch", g.spec()]
+        if s.gps_wander > 0:
+            self.argv += ["--gps-wander", f"{s.gps_wander:g}"]
+        self.truth_log = truth_log
+        """The simulator's own truth (every vehicle's true position at 10 Hz), CSV."""
+        if truth_log is not None:
+            self.argv += ["--truth-log", str(truth_log)]
         self.proc: subprocess.Popen[str] | None = None
         self.lines: list[str] = []
 
@@ -174,7 +186,7 @@ async def _fly(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     sitl = None
     if not urls:
-        sitl = EmbeddedSitl(m, speedup)
+        sitl = EmbeddedSitl(m, speedup, truth_log=log_dir / "truth.csv")
         print(
             f"{PROG}: starting the embedded SITL: {sitl.count} vehicles on UDP "
             f"127.0.0.1:{sitl.base_port}-{sitl.base_port + sitl.count - 1}, x{speedup:g}"
@@ -195,6 +207,24 @@ def _one_vehicle_each(urls: str) -> int | None:
     if all(u.scheme in (Scheme.UDPOUT, Scheme.TCP) for u in parsed):
         return len(parsed)
     return None
+
+
+def _add_truth(summary: dict, path: Path) -> None:
+    """The simulator's true closest approach of two airborne vehicles, into the summary."""
+    from swarmgcs.truth import true_min_separation
+
+    try:
+        sep = true_min_separation(path)
+    except (OSError, ValueError) as exc:  # the flight is over; say why the figure is missing
+        print(f"{PROG}: warning: no true separation from {path}: {exc}", file=sys.stderr)
+        return
+    summary["true_min_separation_m"] = None if math.isinf(sep.min_m) else round(sep.min_m, 3)
+    if math.isfinite(sep.min_m):
+        a, b = sep.pair
+        print(
+            f"{PROG}: true minimum separation {sep.min_m:.2f} m (vehicles {a} and {b} at "
+            f"t = {sep.t_s:.1f} s, the simulator's truth)"
+        )
 
 
 def _capacity_bytes_s(urls: str, baud: int | None) -> float | None:
@@ -274,6 +304,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         command_timeout=m.link.timeout,
         command_retries=m.link.retries,
         command_budget=m.link.budget,
+        heartbeat_period=1.0 / m.link.heartbeat_rate,
         stream_rates=plan.rates,
     )
     if plan.note:
@@ -323,6 +354,8 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
                 interrupted = interrupted or quit_early
             else:
                 summary = await runner.run()
+            if sitl is not None and sitl.truth_log is not None and sitl.truth_log.exists():
+                _add_truth(summary, sitl.truth_log)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

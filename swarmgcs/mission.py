@@ -60,9 +60,65 @@ class LinkSettings:
     """Resends of a command (or parameter exchange) before its vehicle is reported."""
     budget: float = field(default=20.0, metadata={"positive": True})
     """s: the most time one command may take in all (resends back off 1.5x up to 3 s)."""
+    heartbeat_rate: float = field(default=4.0, metadata={"positive": True})
+    """Hz of the ground station's HEARTBEAT: the vehicles' GCS failsafe (5 s) trips only if
+    every one in that time is lost (1 Hz over a 30 % bursty radio trips it every few
+    minutes on some vehicle of twenty)."""
     baud: int | None = field(default=None, metadata={"min": 1})
     """bit/s of the radio when it sits behind UDP or TCP (serial links use their own baud
     rate): with it the link budget is checked and streams are trimmed to fit."""
+
+
+@dataclass(frozen=True)
+class SitlLink:
+    """[sitl.link]: the embedded SITL's radio, each direction (rehearse a field link)."""
+
+    loss: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    """Mean fraction of datagrams lost."""
+    loss_burst: float = field(default=1.0, metadata={"min": 1.0})
+    """Mean run of lost datagrams (1: independent losses; more: Gilbert-Elliott bursts)."""
+    latency_ms: float = field(default=0.0, metadata={"min": 0.0})
+    """ms: mean one-way delay."""
+    jitter_ms: float = field(default=0.0, metadata={"min": 0.0})
+    """ms: uniform +/- around the latency (it reorders datagrams)."""
+    duplicate: float = field(default=0.0, metadata={"min": 0.0, "max": 1.0})
+    """Fraction of datagrams sent twice."""
+    baud: int = field(default=0, metadata={"min": 0})
+    """bit/s of the radio (0: no limit); a datagram that overflows its queue is dropped."""
+
+    def argv(self) -> list[str]:
+        """The `python -m sitl` options for this link (none when it is perfect)."""
+        out: list[str] = []
+        for flag, value, default in (
+            ("--loss", self.loss, 0.0),
+            ("--loss-burst", self.loss_burst, 1.0),
+            ("--latency-ms", self.latency_ms, 0.0),
+            ("--jitter-ms", self.jitter_ms, 0.0),
+            ("--duplicate", self.duplicate, 0.0),
+            ("--baud", self.baud, 0),
+        ):
+            if value != default:
+                out += [flag, f"{value:g}"]
+        return out
+
+
+@dataclass(frozen=True)
+class GpsGlitch:
+    """[[sitl.glitch]]: one vehicle reports a position offset for a while (its truth
+    does not move)."""
+
+    vehicle: int = field(default=1, metadata={"min": 1})
+    """Vehicle number (its system id)."""
+    start: float = field(default=0.0, metadata={"min": 0.0})
+    """s of simulated time the glitch starts."""
+    end: float = field(default=0.0, metadata={"min": 0.0})
+    """s it ends."""
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """m north, east, up added to what the vehicle reports."""
+
+    def spec(self) -> str:
+        n, e, u = self.offset
+        return f"{self.vehicle}:{self.start:g}:{self.end:g}:{n:g},{e:g},{u:g}"
 
 
 @dataclass(frozen=True)
@@ -81,6 +137,12 @@ class Sitl:
     """Random seed of the layout, the GPS noise and everything else random in the SITL."""
     speedup: float = field(default=1.0, metadata={"positive": True})
     """Simulated time runs this many times faster than the wall clock."""
+    link: SitlLink = field(default_factory=SitlLink)
+    """[sitl.link]: loss, latency, jitter, duplication and bandwidth of every vehicle's link."""
+    glitch: tuple[GpsGlitch, ...] = ()
+    """[[sitl.glitch]]: scheduled GPS glitches."""
+    gps_wander: float = field(default=0.0, metadata={"min": 0.0})
+    """m: std of the slow wander of the reported position (an EKF's error; 0: none)."""
     airframe: str = "f450"
     """Airframe name (sitl/airframes) or path to an airframe TOML file."""
     base_port: int = field(default=14541, metadata={"min": 1024, "max": 65000})

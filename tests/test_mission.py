@@ -130,6 +130,8 @@ def test_docs_name_every_mission_key():
         mission.Sitl,
         mission.Control,
         mission.LinkSettings,
+        mission.SitlLink,
+        mission.GpsGlitch,
         mission.Safety,
         mission.TakeoffStage,
         mission.FormationStage,
