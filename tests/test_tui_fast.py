@@ -24,7 +24,6 @@ import asyncio
 import contextlib
 import io
 import time
-import types
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
@@ -39,7 +38,6 @@ from swarmgcs import mission as mission_mod
 from swarmgcs.clock import SimulatorClock
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.runner import Command, Request, Runner
-from swarmgcs.tui import app as tui_app
 from swarmgcs.tui.app import FlySession
 
 X4 = 4.0
@@ -50,16 +48,12 @@ REFRESH_HZ = 5.0 / X4
 
 def run(coro, timeout: float):
     """Run ``coro`` on a virtual-time loop with Textual on its clock (``timeout``: mission s).
-
-    The TUI's frame pacing (swarmgcs/tui/app.py, SwarmApp._paced_frames) reads
-    ``time.monotonic`` rather than the loop's clock (the same clock in production); here it
-    reads the loop's, so the frames fall at the same mission times every run."""
+    The TUI's own frame pacing reads the loop's clock, so the frames fall at the same
+    mission times every run."""
 
     async def main():
         loop = asyncio.get_running_loop()
-        with textual_on(loop), pytest.MonkeyPatch.context() as mp:
-            mp.setattr(tui_app, "time", types.SimpleNamespace(monotonic=loop.time),
-                       raising=False)
+        with textual_on(loop):
             return await asyncio.wait_for(coro, timeout)
 
     return run_virtual(main())

@@ -19,7 +19,6 @@ from __future__ import annotations
 import asyncio
 import os
 import sys
-import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, ClassVar, Protocol
@@ -256,13 +255,14 @@ class SwarmApp(App[Any]):
         pw = min(period_wall, gap / 2.0)
         poll = min(0.002, pw / 10.0)
         regular = False
+        clock = asyncio.get_running_loop().time  # the loop's clock (swarmgcs/clock.py)
         while True:
             self.refresh_view()
-            t_frame = time.monotonic()
-            await asyncio.sleep(max(0.0, gap - pw / 2.0 - (time.monotonic() - t_frame)))
+            t_frame = clock()
+            await asyncio.sleep(max(0.0, gap - pw / 2.0 - (clock() - t_frame)))
             seen = ticks()
             limit = t_frame + (gap + pw / 2.0 if regular else gap)
-            while ticks() == seen and time.monotonic() < limit:
+            while ticks() == seen and clock() < limit:
                 await asyncio.sleep(poll)
             regular = ticks() != seen
 
