@@ -22,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sitl import dynamics
+from sitl.dynamics import _clip
 from sitl.params import GRAVITY_M_S2, Airframe
 
 
@@ -50,6 +51,58 @@ class Setpoints:
         )
 
 
+@dataclass(frozen=True)
+class CascadeConstants:
+    """The numbers of one airframe's cascade as the stages use them, made once per airframe
+    (:func:`cascade_constants`) instead of once per stage and step."""
+
+    position_kp: np.ndarray
+    """(3,) 1/s^2: [kp, kp, kp_altitude] of the position stage."""
+    position_kd: np.ndarray
+    """(3,) 1/s: [kd, kd, kd_altitude]."""
+    position_kp_over_kd: np.ndarray
+    """(3,) 1/s: position_kp / position_kd."""
+    attitude_kp: np.ndarray
+    """(3,) 1/s^2: [kp, kp, kp_yaw] of the attitude stage."""
+    attitude_kd: np.ndarray
+    """(3,) 1/s: [kd, kd, kd_yaw]."""
+    tilt_limit_rad: np.floating
+    """rad: max_tilt_deg."""
+    tilt_floor: np.floating
+    """cos(max_tilt_deg): the floor of cos(theta) cos(phi) in eq. 28."""
+
+
+def cascade_constants(frame: Airframe) -> CascadeConstants:
+    """``frame``'s :class:`CascadeConstants` (kept for the airframes last asked for)."""
+    k = _CONSTANTS.get(id(frame))
+    if k is not None and k[0] is frame:
+        return k[1]
+    c = frame.cascade
+    kp = np.array([c.position.kp, c.position.kp, c.altitude.kp])
+    kd = np.array([c.position.kd, c.position.kd, c.altitude.kd])
+    tilt = np.radians(c.max_tilt_deg)
+    out = CascadeConstants(
+        position_kp=kp,
+        position_kd=kd,
+        position_kp_over_kd=kp / kd,
+        attitude_kp=np.array([c.attitude.kp, c.attitude.kp, c.yaw.kp]),
+        attitude_kd=np.array([c.attitude.kd, c.attitude.kd, c.yaw.kd]),
+        tilt_limit_rad=tilt,
+        tilt_floor=np.cos(tilt),
+    )
+    for a in (out.position_kp, out.position_kd, out.position_kp_over_kd):
+        a.setflags(write=False)
+    out.attitude_kp.setflags(write=False)
+    out.attitude_kd.setflags(write=False)
+    if len(_CONSTANTS) > 64:
+        _CONSTANTS.clear()
+    _CONSTANTS[id(frame)] = (frame, out)
+    return out
+
+
+_CONSTANTS: dict[int, tuple[Airframe, CascadeConstants]] = {}
+
+
 def position_to_acceleration(
     position: np.ndarray,
     velocity: np.ndarray,
@@ -65,12 +118,11 @@ def position_to_acceleration(
     the setpoint held: d/dt a_d = kp (v_d - v) - kd a on free axes, -kd a where
     the speed demand is clamped. ``acceleration`` is the measured (N, 3) m/s^2.
     """
-    c = frame.cascade
-    kp = np.array([c.position.kp, c.position.kp, c.altitude.kp])
-    kd = np.array([c.position.kd, c.position.kd, c.altitude.kd])
+    k = cascade_constants(frame)
+    kd, kp_kd = k.position_kd, k.position_kp_over_kd
     err = np.where(sp.position_valid, sp.position_enu - position, 0.0)
-    v_dem = sp.velocity_enu + (kp / kd) * err
-    dv_dem = np.where(sp.position_valid, (kp / kd) * (sp.velocity_enu - velocity), 0.0)
+    v_dem = sp.velocity_enu + kp_kd * err
+    dv_dem = np.where(sp.position_valid, kp_kd * (sp.velocity_enu - velocity), 0.0)
 
     lim = frame.limits
     h = np.hypot(v_dem[:, 0], v_dem[:, 1])
@@ -80,7 +132,7 @@ def position_to_acceleration(
         v_dem[over_h, :2] *= scale[:, None]
         dv_dem[over_h, :2] = 0.0
     over_z = (v_dem[:, 2] > lim.speed_up_m_s) | (v_dem[:, 2] < -lim.speed_down_m_s)
-    v_dem[:, 2] = np.clip(v_dem[:, 2], -lim.speed_down_m_s, lim.speed_up_m_s)
+    _clip(v_dem[:, 2], -lim.speed_down_m_s, lim.speed_up_m_s, out=v_dem[:, 2])
     dv_dem[over_z, 2] = 0.0
 
     a_d = kd * (v_dem - velocity)
@@ -95,7 +147,7 @@ def acceleration_to_thrust(a_z: np.ndarray, euler: np.ndarray, frame: Airframe) 
     cosine of the tilt limit so the division stays bounded, and F >= 0.
     """
     tilt = np.cos(euler[:, 0]) * np.cos(euler[:, 1])
-    floor = np.cos(np.radians(frame.cascade.max_tilt_deg))
+    floor = cascade_constants(frame).tilt_floor
     F = frame.body.mass_kg * (GRAVITY_M_S2 + a_z) / np.maximum(tilt, floor)
     return np.maximum(F, 0.0)
 
@@ -112,13 +164,17 @@ def acceleration_to_attitude(
     """
     s, c = np.sin(yaw), np.cos(yaw)
     ax, ay = a_xy[:, 0], a_xy[:, 1]
-    angles = np.stack([ax * s - ay * c, ax * c + ay * s], axis=1) / GRAVITY_M_S2
+    angles = np.empty((yaw.shape[0], 2))
+    np.subtract(ax * s, ay * c, out=angles[:, 0])
+    np.add(ax * c, ay * s, out=angles[:, 1])
+    angles /= GRAVITY_M_S2
+    rates = np.zeros_like(angles)
     if frame.cascade.rate_feedforward:
         dax, day = da_xy[:, 0], da_xy[:, 1]
-        rates = np.stack([dax * s - day * c, dax * c + day * s], axis=1) / GRAVITY_M_S2
-    else:
-        rates = np.zeros_like(angles)
-    limit = np.radians(frame.cascade.max_tilt_deg)
+        np.subtract(dax * s, day * c, out=rates[:, 0])
+        np.add(dax * c, day * s, out=rates[:, 1])
+        rates /= GRAVITY_M_S2
+    limit = cascade_constants(frame).tilt_limit_rad
     tilt = np.hypot(angles[:, 0], angles[:, 1])
     over = tilt > limit
     if over.any():
@@ -140,11 +196,9 @@ def attitude_to_acceleration(
     frame: Airframe,
 ) -> np.ndarray:
     """Eqs. 36-38: angle and rate errors -> (N, 3) angular acceleration demand u_pd (rad/s^2)."""
-    c = frame.cascade
-    kp = np.array([c.attitude.kp, c.attitude.kp, c.yaw.kp])
-    kd = np.array([c.attitude.kd, c.attitude.kd, c.yaw.kd])
+    k = cascade_constants(frame)
     err = wrap_angle(euler_d - euler)
-    return kp * err + kd * (euler_rate_d - euler_rate)
+    return k.attitude_kp * err + k.attitude_kd * (euler_rate_d - euler_rate)
 
 
 def acceleration_to_torque(
@@ -168,14 +222,10 @@ def acceleration_to_torque(
     Ixx, Iyy, Izz = inertia
     Jr = frame.body.rotor_inertia_kgm2
     dphi, dtheta, dpsi = euler_rate[:, 0], euler_rate[:, 1], euler_rate[:, 2]
-    u = np.stack(
-        [
-            dtheta * dpsi * (Iyy - Izz) / Ixx - dtheta * w_r * Jr / Ixx,
-            dphi * dpsi * (Izz - Ixx) / Iyy + dphi * w_r * Jr / Iyy,
-            dphi * dtheta * (Ixx - Iyy) / Izz,
-        ],
-        axis=1,
-    )
+    u = np.empty((u_pd.shape[0], 3))
+    np.subtract(dtheta * dpsi * (Iyy - Izz) / Ixx, dtheta * w_r * Jr / Ixx, out=u[:, 0])
+    np.add(dphi * dpsi * (Izz - Ixx) / Iyy, dphi * w_r * Jr / Iyy, out=u[:, 1])
+    np.divide(dphi * dtheta * (Ixx - Iyy), Izz, out=u[:, 2])
     scale = np.array([Ixx / frame.body.arm_length_m, Iyy / frame.body.arm_length_m, Izz])
     return (u + u_pd) * scale
 
@@ -186,10 +236,12 @@ def wrench_to_rotor_speed(thrust: np.ndarray, torque: np.ndarray, frame: Airfram
     Squared speeds below zero become zero; the speed is then saturated in rad/s to
     [w_min, w_max] (deviation D6: the paper saturates the square).
     """
-    wrench = np.concatenate([thrust[:, None], torque], axis=1)
+    wrench = np.empty((thrust.shape[0], 4))
+    wrench[:, 0] = thrust
+    wrench[:, 1:] = torque
     w2 = wrench @ frame.mixer.T
     r = frame.rotors
-    return np.clip(np.sqrt(np.maximum(w2, 0.0)), r.speed_min_rad_s, r.speed_max_rad_s)
+    return _clip(np.sqrt(np.maximum(w2, 0.0)), r.speed_min_rad_s, r.speed_max_rad_s)
 
 
 def measured_acceleration(
@@ -242,6 +294,9 @@ def run_cascade(
     )
     thrust = acceleration_to_thrust(a_d[:, 2], euler, frame)
     angles_d, rates_d = acceleration_to_attitude(a_d[:, :2], da_d[:, :2], euler[:, 2], frame)
-    euler_d = np.concatenate([angles_d, sp.yaw_rad[:, None]], axis=1)
-    rate_d = np.concatenate([rates_d, np.zeros((state.shape[0], 1))], axis=1)
+    euler_d = np.empty((state.shape[0], 3))
+    euler_d[:, :2] = angles_d
+    euler_d[:, 2] = sp.yaw_rad
+    rate_d = np.zeros((state.shape[0], 3))
+    rate_d[:, :2] = rates_d
     return attitude_to_rotor_speed(state, rotor_speed, euler, rate, euler_d, rate_d, thrust, frame)

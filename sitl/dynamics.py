@@ -23,6 +23,11 @@ from __future__ import annotations
 
 import numpy as np
 
+try:
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    from numpy.core.umath import clip as _clip
+
 from sitl.params import GRAVITY_M_S2, Airframe
 
 P = slice(0, 3)
@@ -44,40 +49,84 @@ def initial_state(positions_enu: np.ndarray, yaw_rad: np.ndarray | None = None) 
     return state
 
 
+# The functions below write their columns into one output array rather than stacking
+# them (np.stack / np.concatenate cost several arithmetic operations each on the arrays
+# of a few vehicles) and call the ufunc behind np.clip (_clip) directly; the arithmetic,
+# and so every bit of each result, is that of the equations in the docstrings.
+_TWO_PI = 2.0 * np.pi
+_SINC_EPS = np.finfo(np.float64).eps
+"""np.sinc's stand-in for 0 (numpy 2: where(x, x, eps); numpy 1 used 1e-20: sin(y) / y is
+1.0 for either)."""
+
+
+def _rotor_constants(frame: Airframe) -> tuple[np.ndarray, np.ndarray]:
+    """(allocation.T, spins as floats) of ``frame``, made once per airframe."""
+    k = _ROTOR_CONSTANTS.get(id(frame))
+    if k is None or k[0] is not frame:
+        if len(_ROTOR_CONSTANTS) > 64:
+            _ROTOR_CONSTANTS.clear()
+        k = (frame, frame.allocation.T, np.asarray(frame.rotors.spins, dtype=float))
+        _ROTOR_CONSTANTS[id(frame)] = k
+    return k[1], k[2]
+
+
+_ROTOR_CONSTANTS: dict[int, tuple[Airframe, np.ndarray, np.ndarray]] = {}
+
+
 def thrust_axis(q: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternion -> (N, 3) body z axis in ENU: R_body_to_enu e3 (eq. 26, 3rd column)."""
+    """(N, 4) quaternion -> (N, 3) body z axis in ENU: R_body_to_enu e3 (eq. 26, 3rd column).
+
+    [2 (x z + w y), 2 (y z - w x), 1 - 2 (x^2 + y^2)].
+    """
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    return np.stack(
-        [2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)], axis=1
-    )
+    out = np.empty((q.shape[0], 3))
+    np.add(x * z, w * y, out=out[:, 0])
+    np.subtract(y * z, w * x, out=out[:, 1])
+    out[:, :2] *= 2.0
+    np.subtract(1.0, 2.0 * (x * x + y * y), out=out[:, 2])
+    return out
 
 
 def euler_zyx(q: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternion -> (N, 3) Z-Y-X Euler angles (roll phi, pitch theta, yaw psi), rad."""
+    """(N, 4) quaternion -> (N, 3) Z-Y-X Euler angles (roll phi, pitch theta, yaw psi), rad.
+
+    roll = atan2(2 (w x + y z), 1 - 2 (x^2 + y^2)), pitch = asin(2 (w y - z x)) (the
+    argument clipped to [-1, 1]), yaw = atan2(2 (w z + x y), 1 - 2 (y^2 + z^2)).
+    """
     w, x, y, z = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    roll = np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = np.arcsin(np.clip(2.0 * (w * y - z * x), -1.0, 1.0))
-    yaw = np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return np.stack([roll, pitch, yaw], axis=1)
+    out = np.empty((q.shape[0], 3))
+    np.arctan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y), out=out[:, 0])
+    np.arcsin(_clip(2.0 * (w * y - z * x), -1.0, 1.0), out=out[:, 1])
+    np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z), out=out[:, 2])
+    return out
 
 
 def euler_rates(euler: np.ndarray, omega_body: np.ndarray) -> np.ndarray:
-    """(N, 3) angles and (N, 3) body rates (rad/s) -> (N, 3) Euler angle rates (rad/s)."""
+    """(N, 3) angles and (N, 3) body rates (rad/s) -> (N, 3) Euler angle rates (rad/s).
+
+    [p + (sin phi q + cos phi r) tan theta, cos phi q - sin phi r,
+    (sin phi q + cos phi r) / cos theta].
+    """
     sr, cr = np.sin(euler[:, 0]), np.cos(euler[:, 0])
     cp = np.cos(euler[:, 1])
     tp = np.tan(euler[:, 1])
     p, q, r = omega_body[:, 0], omega_body[:, 1], omega_body[:, 2]
-    return np.stack([p + (sr * q + cr * r) * tp, cr * q - sr * r, (sr * q + cr * r) / cp], axis=1)
+    m = sr * q + cr * r
+    out = np.empty((euler.shape[0], 3))
+    np.add(p, m * tp, out=out[:, 0])
+    np.subtract(cr * q, sr * r, out=out[:, 1])
+    np.divide(m, cp, out=out[:, 2])
+    return out
 
 
 def rotor_wrench(rotor_speed: np.ndarray, frame: Airframe) -> np.ndarray:
     """(N, n) rotor speeds (rad/s) -> (N, 4) [F (N), tau_xyz (N m, body)], eqs. 23-25."""
-    return (rotor_speed * rotor_speed) @ frame.allocation.T
+    return (rotor_speed * rotor_speed) @ _rotor_constants(frame)[0]
 
 
 def rotor_gyro_speed(rotor_speed: np.ndarray, frame: Airframe) -> np.ndarray:
     """(N, n) rotor speeds -> (N,) w_r = -w1 + w2 - w3 + w4 (rad/s), the paper's signed sum."""
-    return -(rotor_speed @ np.asarray(frame.rotors.spins, dtype=float))
+    return -(rotor_speed @ _rotor_constants(frame)[1])
 
 
 def gyroscopic_acceleration(
@@ -95,7 +144,11 @@ def gyroscopic_acceleration(
     fx = -(q * Iw[:, 2] - r * Iw[:, 1]) - Jr_wr * q
     fy = -(r * Iw[:, 0] - p * Iw[:, 2]) + Jr_wr * p
     fz = -(p * Iw[:, 1] - q * Iw[:, 0])
-    return np.stack([fx, fy, fz], axis=1) / inertia
+    out = np.empty((omega_body.shape[0], 3))
+    np.divide(fx, inertia[0], out=out[:, 0])
+    np.divide(fy, inertia[1], out=out[:, 1])
+    np.divide(fz, inertia[2], out=out[:, 2])
+    return out
 
 
 def accelerations(
@@ -122,23 +175,40 @@ def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product of (N, 4) quaternions (w, x, y, z)."""
     aw, ax, ay, az = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
     bw, bx, by, bz = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=1,
-    )
+    out = np.empty((a.shape[0], 4))
+    np.subtract(aw * bw - ax * bx - ay * by, az * bz, out=out[:, 0])
+    np.subtract(aw * bx + ax * bw + ay * bz, az * by, out=out[:, 1])
+    np.add(aw * by - ax * bz + ay * bw, az * bx, out=out[:, 2])
+    np.add(aw * bz + ax * by - ay * bx, az * bw, out=out[:, 3])
+    return out
 
 
 def quat_exp(rotation_vector: np.ndarray) -> np.ndarray:
     """(N, 3) rotation vectors (rad) -> (N, 4) unit quaternions."""
     angle = np.sqrt(np.einsum("ij,ij->i", rotation_vector, rotation_vector))
-    # sin(angle / 2) / angle, finite at angle = 0 (np.sinc(x) = sin(pi x) / (pi x)).
-    half_sinc = 0.5 * np.sinc(angle / (2.0 * np.pi))
-    return np.concatenate([np.cos(angle / 2.0)[:, None], rotation_vector * half_sinc[:, None]], 1)
+    out = np.empty((angle.shape[0], 4))
+    np.cos(angle / 2.0, out=out[:, 0])
+    np.multiply(rotation_vector, _half_sinc(angle)[:, None], out=out[:, 1:])
+    return out
+
+
+def _half_sinc(angle: np.ndarray) -> np.ndarray:
+    """sin(angle / 2) / angle, finite at angle = 0: 0.5 np.sinc(angle / 2 pi), whose
+    arithmetic (numpy 2: y = pi x, y = where(y, y, eps), sin(y) / y) it repeats inline."""
+    y = angle / _TWO_PI
+    y *= np.pi
+    y = np.where(y, y, _SINC_EPS)
+    s = np.sin(y)
+    s /= y
+    s *= 0.5
+    return s
+
+
+def normalize_quat(q: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """(N, 4) -> (N, 4) unit quaternions: q / np.linalg.norm(q, axis=1, keepdims=True),
+    with norm's own arithmetic (sqrt of add.reduce of q * q along the row)."""
+    norm = np.sqrt(np.add.reduce(q * q, axis=1, keepdims=True))
+    return np.divide(q, norm, out=out)
 
 
 def motor_step(
@@ -179,14 +249,14 @@ def step(
     """
     lin, ang = accelerations(state, rotor_speed, frame, external_force_enu)
     new = np.empty_like(state)
-    new[:, V] = state[:, V] + lin * dt
-    new[:, W] = state[:, W] + ang * dt
-    new[:, P] = state[:, P] + new[:, V] * dt
+    np.add(state[:, V], lin * dt, out=new[:, V])
+    np.add(state[:, W], ang * dt, out=new[:, W])
+    np.add(state[:, P], new[:, V] * dt, out=new[:, P])
     q = quat_multiply(state[:, Q], quat_exp(new[:, W] * dt))
-    new[:, Q] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    normalize_quat(q, out=new[:, Q])
 
     contact = new[:, 2] <= ground_z_m
-    if contact.any():
+    if np.count_nonzero(contact):
         rows = np.flatnonzero(contact)
         new[rows, 2] = ground_z_m
         new[rows, 3:6] = 0.0
