@@ -22,7 +22,7 @@ MISSION = ROOT / "missions" / "square_triangle.toml"
 
 
 def fly_with(
-    tmp_path: Path, extra: str, speedup: str = "4"
+    tmp_path: Path, extra: str, speedup: str = "8"
 ) -> tuple[subprocess.CompletedProcess, Path]:
     text = MISSION.read_text().replace("[control]", extra + "\n[control]", 1)
     path = tmp_path / "field.toml"
