@@ -372,7 +372,7 @@ class _Step:
         self.P, self.V, self.W = s[0:3], s[3:6], s[10:13]
         self.p, self.q, self.r = s[10], s[11], s[12]
         self.new = new = e((13, n))
-        self.new_V, self.new_W, self.new_PV = new[3:6], new[10:13], new[0:6]
+        self.new_P, self.new_V, self.new_W, self.new_PV = new[0:3], new[3:6], new[10:13], new[0:6]
         self.g = g = e((len(_GATHER), n))
         self.g_www, self.g_xzy, self.g_yxz, self.g_zyx = g[0:3], g[3:6], g[6:9], g[9:12]
         self.g_xyyz, self.om5, self.g_qp, self.g_a = g[12:16], g[16:21], g[21:23], g[23:39]
@@ -457,6 +457,8 @@ class _Step:
         else:
             frames, self.batched = [(groups[0][0], every)], False
         self.cascade = _CascadeNumbers(frames, self.n)
+        if not self.cascade.rate_feedforward:
+            self.setpoint[3:5] = 0.0  # no rate feed-forward: the rate setpoints are 0 (D4)
 
     def begin(self, world: World) -> None:
         """Read the setpoints, which hold over the steps of one World.step."""
@@ -531,7 +533,7 @@ class _Step:
         mul(acc, dt, acc)
         new_V = add(self.V, lin, self.new_V)
         add(self.W, ang, self.new_W)
-        add(self.P, mul(new_V, dt, self.step_v), self.new[0:3])
+        add(self.P, mul(new_V, dt, self.step_v), self.new_P)
         rv = mul(self.new_W, dt, self.rv)
         rv_rows = self.rv_rows
         rv_rows[...] = rv.T
