@@ -22,7 +22,7 @@ MISSION = ROOT / "missions" / "square_triangle.toml"
 
 
 def fly_with(
-    tmp_path: Path, extra: str, speedup: str = "8"
+    tmp_path: Path, extra: str, speedup: str = "6"
 ) -> tuple[subprocess.CompletedProcess, Path]:
     text = MISSION.read_text().replace("[control]", extra + "\n[control]", 1)
     path = tmp_path / "field.toml"
@@ -45,6 +45,7 @@ def assert_flown_safely(out: subprocess.CompletedProcess, flight: Path) -> dict:
     assert summary["result"] == "ok" and summary["landed"] == 20, summary
     stages = {s["name"]: s for s in summary["stages"]}
     assert stages["square"]["completed"] and stages["triangle"]["completed"], summary
+    assert summary["overruns"] < 0.02 * summary["ticks"], summary  # the tick held at x6
     truth = true_min_separation(flight / "truth.csv")
     assert truth.samples > 300  # the whole flight at 10 Hz
     assert truth.min_m >= 2.0, truth
