@@ -8,6 +8,7 @@ import io
 from pathlib import Path
 
 import numpy as np
+import pytest
 from inprocess import InProcessSitl, flying
 from virtualtime import run_virtual
 
@@ -66,6 +67,7 @@ def write(tmp_path: Path, swarm: str) -> Path:
     return path
 
 
+@pytest.mark.slow  # a whole mission in virtual time (15-35 s of CPU)
 def test_a_vehicle_that_never_arms_is_left_out_and_the_others_fly_the_mission(tmp_path):
     summary, said, sim = run_virtual(fly(write(tmp_path, "min_vehicles = 3")), timeout=300)
     assert summary["result"] == "ok", said[-3000:]
@@ -83,6 +85,7 @@ def test_a_vehicle_that_never_arms_is_left_out_and_the_others_fly_the_mission(tm
     assert (sim.world.position_enu[:, 2] < 0.05).all()
 
 
+@pytest.mark.slow  # a whole mission in virtual time (15-35 s of CPU)
 def test_by_default_every_vehicle_is_needed_and_nobody_is_left_in_the_air(tmp_path):
     summary, said, sim = run_virtual(fly(write(tmp_path, "")), timeout=300)
     assert "arming" in summary["result"] and "1 of 4 vehicles failed" in summary["result"]

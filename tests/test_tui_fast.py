@@ -102,6 +102,7 @@ async def press(pilot, *keys: str) -> None:
 
 # ------------------------------------------------------------------------ pause, resume, skip
 @pytest.mark.timeout(150)
+@pytest.mark.slow  # a long simulation (10-25 s of CPU); ctrl-c stays in the fast lane
 def test_pause_holds_resume_flies_on_skip_ends_the_stage(tmp_path):
     path = write_mission(tmp_path, "pause", 4, [{"name": "square"},
                                                 {"name": "line", "shape": "line", **NEVER}],
@@ -147,6 +148,7 @@ def test_pause_holds_resume_flies_on_skip_ends_the_stage(tmp_path):
 
 # ------------------------------------------------------------------------ selected vehicles
 @pytest.mark.timeout(150)
+@pytest.mark.slow  # a long simulation (10-25 s of CPU); ctrl-c stays in the fast lane
 def test_land_rtl_and_force_disarm_selected_then_land_all(tmp_path):
     path = write_mission(tmp_path, "selected", 5, [{"name": "square", **NEVER}])
 
@@ -190,6 +192,7 @@ def test_land_rtl_and_force_disarm_selected_then_land_all(tmp_path):
 
 # ------------------------------------------------------------------------ RTL all, land all
 @pytest.mark.timeout(150)
+@pytest.mark.slow  # a long simulation (10-25 s of CPU); ctrl-c stays in the fast lane
 def test_rtl_all_brings_every_vehicle_home(tmp_path):
     path = write_mission(tmp_path, "rtl", 4, [{"name": "square", **NEVER}])
 
@@ -214,6 +217,7 @@ def test_rtl_all_brings_every_vehicle_home(tmp_path):
 
 
 @pytest.mark.timeout(150)
+@pytest.mark.slow  # a long simulation (10-25 s of CPU); ctrl-c stays in the fast lane
 def test_quit_asks_then_lands_everyone_and_closes(tmp_path):
     path = write_mission(tmp_path, "quit", 4, [{"name": "square", **NEVER}])
 
