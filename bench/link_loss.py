@@ -40,7 +40,10 @@ def fly(mission: Path, loss: float, latency: float, burst: float, speedup: float
     )
     wall = time.monotonic() - start
     flights = sorted(p for p in log_dir.iterdir() if p.is_dir()) if log_dir.exists() else []
-    summary = json.loads((flights[-1] / "summary.json").read_text()) if flights else {}
+    done = flights[-1] / "summary.json" if flights else None
+    summary = json.loads(done.read_text()) if done is not None and done.exists() else {}
+    if not summary:  # refused before flying (no summary): say why in the table's notes
+        summary = {"why": (out.stdout + out.stderr).strip().splitlines()[-1:]}
     return out.returncode, summary, wall
 
 
@@ -74,7 +77,8 @@ def main() -> int:
                     f"  {figure(sq.get('final_rms_m')):>5}  {figure(tr.get('settle_s')):>10}"
                     f"  {figure(tr.get('final_rms_m')):>5}  "
                     f"{figure(s.get('true_min_separation_m')):>14}  "
-                    f"{s.get('landed', '-')!s:>6}  {wall:6.0f}",
+                    f"{s.get('landed', '-')!s:>6}  {wall:6.0f}"
+                    + (f"  # {s['why'][0]}" if s.get("why") else ""),
                     flush=True,
                 )
                 if rc == 0:

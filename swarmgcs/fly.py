@@ -254,7 +254,12 @@ async def _wait_ready(
     than ``expected`` are ready in time, flies on with them if at least ``min_vehicles``
     are (naming the missing ones), else refuses naming them."""
     waiting = asyncio.ensure_future(
-        gcs.wait_ready(count=expected, timeout=READY_TIMEOUT_S, min_fix=3)
+        gcs.wait_ready(
+            count=expected,
+            timeout=READY_TIMEOUT_S,
+            min_fix=3,
+            setup_timeout=READY_TIMEOUT_S + 2.0 * gcs.config.command_budget,
+        )
     )
     try:
         while not waiting.done():

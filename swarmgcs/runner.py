@@ -433,7 +433,7 @@ class Runner:
             if up.all():
                 res.completed = True
                 break
-            if self.now() - start > stage.timeout:
+            if self.now() - climb_start > stage.timeout:  # the climb's, not the commands'
                 res.note = f"timed out: {int((~up).sum())} vehicles not at {stage.altitude:g} m"
                 break
             self._progress()

@@ -635,11 +635,15 @@ class GroundStation:
         *,
         timeout: float = 30.0,
         min_fix: int = 0,
+        setup_timeout: float | None = None,
     ) -> list[int]:
-        """Wait until the vehicles are heard, have a position, their streams are set up,
-        and (``min_fix``) a GPS fix of at least that MAV_GPS_FIX_TYPE."""
+        """Wait until the vehicles are heard, have a position (``timeout``), then until their
+        streams are set up and (``min_fix``) a GPS fix of at least that MAV_GPS_FIX_TYPE
+        (``setup_timeout``, default ``timeout``: over a lossy radio each stream request may
+        take several resends)."""
         t = self.table
         ids = await self.wait_for_vehicles(count, sysids, timeout=timeout, need_position=True)
+        timeout = timeout if setup_timeout is None else setup_timeout
 
         def streams_and_fix() -> bool:
             for s in ids:
