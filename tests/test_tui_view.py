@@ -194,7 +194,7 @@ def test_quit_asks_when_vehicles_fly_and_not_when_they_are_down():
 
 
 @pytest.mark.slow  # Textual's pilot waits for idle after each key: 1-2 s
-def test_the_view_refreshes_at_5_hz_with_1000_vehicles():
+def test_the_view_keeps_refreshing_with_1000_vehicles():
     app, _ = make_app(demo_snapshot(1000))
     out = {}
 
