@@ -1,10 +1,10 @@
 """``python -m sitl`` (and ``swarmgcs sitl``): N simulated ArduPilot copters on UDP or TCP.
 
-Parses the options, places the vehicles, loads their saved parameters
-(``--state-dir``), builds the world, the fleet and the link, prints one line per
-vehicle, then serves until SIGINT or SIGTERM and exits 0. Bad options (and a
-corrupt state file) give one line on stderr and exit 2; a runtime failure (a
-port already taken) one line and exit 1; never a traceback.
+Parses the options, places the vehicles, loads their saved parameters and signing
+keys (``--state-dir``) and the ``--signing-key``, builds the world, the fleet and the
+link, prints one line per vehicle, then serves until SIGINT or SIGTERM and exits 0.
+Bad options (and a corrupt state file or a bad key file) give one line on stderr and
+exit 2; a runtime failure (a port already taken) one line and exit 1; never a traceback.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from sitl.server import (
     VehiclePorts,
     parse_udp_url,
 )
+from sitl.signing import REJECT_COUNTERS, KeyFileError, KeyStore, load_key
 from sitl.truthlog import TruthLog
 from sitl.vehicle import Fleet
 from sitl.world import World
@@ -144,6 +145,16 @@ over the options above, a later one wins): VEHICLES all (default), 3, 1-4 or 2,5
 KEY one of loss, loss-burst, latency-ms, jitter-ms, jitter-dist, duplicate, baud,
 queue-bytes (as the options; "_" for "-" also accepted). E.g. --link-spec
 down:latency-ms=150,jitter-ms=40  --link-spec 3:loss=0.3,loss-burst=8"""
+
+SIGNING_HELP = """\
+MAVLink 2 signing (off by default). A vehicle with a 32-byte secret key signs every frame
+it sends and handles only frames signed with its key whose timestamp is new: unsigned,
+wrongly signed and replayed frames are dropped without an answer (RADIO_STATUS excepted,
+as ArduPilot) and counted at exit. SETUP_SIGNING sets a vehicle's key while it is
+disarmed (signed with the current key once it has one; an all-zero key turns signing
+off). A vehicle's own timestamp is its simulated clock (the wall clock at start plus
+simulated time, so ahead of the wall clock with --speedup above 1), raised by every
+newer accepted timestamp; a new stream may be at most 60 s behind it."""
 
 GPS_HELP = """\
 The error of the position the vehicles report (GLOBAL_POSITION_INT, GPS_RAW_INT,
@@ -358,6 +369,16 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="S",
         help="print the achieved speed every S wall seconds (0: never)",
     )
+    g = p.add_argument_group("signing", SIGNING_HELP)
+    g.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="FILE",
+        help="every vehicle signs with the key in FILE (exactly 32 raw bytes) from the "
+        "start; without it, a key a vehicle was sent by SETUP_SIGNING is kept with "
+        "--state-dir (DIR/signing-<i>.key, mode 0600) and loaded at start; this option "
+        "overrides those",
+    )
     p.add_argument("--profile", default=None, help=argparse.SUPPRESS)
     _add_field_arguments(p)
     return p
@@ -422,6 +443,10 @@ class Sim:
     """The --state-dir parameters, if any."""
     truth: TruthLog | None = None
     """The --truth-log, if any."""
+    keys: KeyStore | None = None
+    """The --state-dir signing keys, if any."""
+    signing_source: str | None = None
+    """Where the start's signing keys came from (None: no vehicle signs at start)."""
 
 
 def system_ids(count: int) -> list[int]:
@@ -462,6 +487,7 @@ def build(args: argparse.Namespace) -> Sim:
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     store, saved = _load_state(args.state_dir, args.count)
+    keystore, keys, signing_source = _load_keys(args)
     sysids = boot_sysids(system_ids(args.count), saved)
     if args.gcs is not None and len(set(sysids)) != len(sysids):
         raise UsageError(
@@ -475,6 +501,11 @@ def build(args: argparse.Namespace) -> Sim:
     fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time())
     if store is not None:
         _restore(fleet, store, saved)
+    for i, key in enumerate(keys):
+        if key is not None:
+            fleet.set_signing_key(i, key)
+    if keystore is not None:
+        fleet.on_signing_key = keystore.save
     impairment, position_error = field_conditions(args, args.count)
     fleet.telemetry.position_error = position_error
     link = _link(fleet, args)
@@ -488,7 +519,7 @@ def build(args: argparse.Namespace) -> Sim:
             link.close()
             raise UsageError(f"--truth-log {args.truth_log}: {exc.strerror or exc}") from None
         server.after_tick.append(truth.tick)
-    return Sim(world, fleet, server, ltp, store, truth)
+    return Sim(world, fleet, server, ltp, store, truth, keystore, signing_source)
 
 
 def link_base(args: argparse.Namespace) -> impair.ChannelSpec:
@@ -547,6 +578,24 @@ def _load_state(directory: str | None, count: int) -> tuple[ParamStore | None, l
         raise UsageError(str(exc)) from None
 
 
+def _load_keys(
+    args: argparse.Namespace,
+) -> tuple[KeyStore | None, list[bytes | None], str | None]:
+    """The --state-dir key store, each vehicle's key at start (--signing-key for all, else
+    the saved ones) and where they came from; UsageError naming a bad key file."""
+    keystore = KeyStore(args.state_dir) if args.state_dir is not None else None
+    try:
+        if args.signing_key is not None:
+            return keystore, [load_key(args.signing_key)] * args.count, args.signing_key
+        if keystore is None:
+            return None, [None] * args.count, None
+        keys = [keystore.load(i) for i in range(args.count)]
+    except KeyFileError as exc:
+        raise UsageError(str(exc)) from None
+    source = str(keystore.directory) if any(k is not None for k in keys) else None
+    return keystore, keys, source
+
+
 def boot_sysids(default: list[int], saved: list[dict[str, float]]) -> list[int]:
     """System ids at boot: a valid saved SYSID_THISMAV replaces vehicle i's default."""
     valid = PARAMS[PARAM_INDEX[SYSID_PARAM]].valid
@@ -591,6 +640,9 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
         f"seed {args.seed}, speedup {args.speedup:g}{kept}",
         flush=False,
     )
+    if sim.signing_source is not None:
+        rows = [i + 1 for i, k in enumerate(sim.fleet.signing.keys) if k is not None]
+        print(f"{PROG}: signing: vehicles {_ranges(rows)}, key from {sim.signing_source}")
     for line in field_lines(sim, args):
         print(f"{PROG}: {line}")
     link = sim.server.link
@@ -674,13 +726,20 @@ def _summary(sim: Sim) -> str:
     tcp = link.kind == "tcp"
     rx_unit, tx_unit = ("reads", "writes") if tcp else ("datagrams", "datagrams")
     clients = f"; {ls.connections} tcp clients, {ls.dropped_frames} frames dropped" if tcp else ""
+    refused = [t[name] for name in REJECT_COUNTERS]
+    signing = ""
+    if any(refused) or sim.fleet.signing.active or sim.signing_source is not None:
+        unsigned, bad_signature, replay = refused
+        signing = (
+            f"; signing refused {unsigned} unsigned, {bad_signature} bad signature, {replay} replay"
+        )
     return (
         f"{PROG}: stopped at {sim.world.time_s:.2f} s simulated in {st.wall_s:.2f} s wall "
         f"(x{st.ratio:.2f}, cpu {st.cpu_s:.2f} s); rx {ls.datagrams_in} {rx_unit}, "
         f"{t['rx_messages']} handled, {t['rx_bad']} bad, "
         f"{t['rx_misaddressed'] + ls.misaddressed} misaddressed, {t['rx_unhandled']} unhandled, "
         f"{t['rx_ignored']} ignored; tx {ls.datagrams_out} {tx_unit}, "
-        f"{ls.send_errors} send errors{clients}"
+        f"{ls.send_errors} send errors{clients}{signing}"
     )
 
 

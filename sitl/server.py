@@ -4,7 +4,9 @@ One process, one thread, one ``select.epoll`` loop:
 
 * **Links.** :class:`VehiclePorts` gives every vehicle its own UDP socket on
   ``host:base_port + i`` (a ground station reaches it with pymavlink's
-  ``udpout:host:port``; the vehicle answers whoever wrote to it last).
+  ``udpout:host:port``; the vehicle answers whoever wrote to it last; with a signing
+  key, a datagram moves the answers elsewhere only if one of its frames passes the key,
+  so an unsigned flood from another address cannot take the telemetry away).
   :class:`SharedPort` puts all vehicles behind one socket (``--gcs udpout:`` or
   ``udpin:``), told apart by system id as on a real telemetry network; inbound
   messages are routed by ``target_system`` (0 or none: every vehicle).
@@ -16,11 +18,12 @@ One process, one thread, one ``select.epoll`` loop:
 * **Decoding.** Each datagram is parsed on its own by a pymavlink parser
   (``parse_buffer``; a frame cut off at the end of a datagram is counted and
   dropped, never glued to the next datagram); bad frames, foreign or unknown
-  messages are counted and ignored. TCP is a byte stream instead: each client
-  has one parser that keeps its buffer between reads (:func:`parse_stream`), so
-  a frame split across reads is reassembled. A socket is read at most
-  ``MAX_BURST`` times per round, so a flood on one vehicle cannot starve the
-  others or the clock.
+  messages are counted and ignored. A signed frame is decoded without the key
+  and checked by ``Fleet.handle`` (:mod:`sitl.signing`). TCP is a byte stream
+  instead: each client has one parser that keeps its buffer between reads
+  (:func:`parse_stream`), so a frame split across reads is reassembled. A socket
+  is read at most ``MAX_BURST`` times per round, so a flood on one vehicle cannot
+  starve the others or the clock.
 * **Field conditions.** With ``Link.impair`` set (``--loss``, ``--latency-ms``, ...:
   :mod:`sitl.impair`), each datagram in and out passes its vehicle's impaired channel
   for its direction; what is not due at once waits in that direction's heap and is
@@ -274,7 +277,8 @@ class Link:
 
 
 class VehiclePorts(Link):
-    """One UDP socket per vehicle on ``host:base_port + i``; replies go to the last sender."""
+    """One UDP socket per vehicle on ``host:base_port + i``; replies go to the last sender
+    (of a verified frame, for a vehicle with a signing key that has a peer already)."""
 
     def __init__(self, fleet: Fleet, host: str, base_port: int) -> None:
         self.fleet = fleet
@@ -311,23 +315,38 @@ class VehiclePorts(Link):
                 continue
             stats.datagrams_in += 1
             stats.bytes_in += len(data)
-            self.peer[i] = addr
+            peer = self.peer[i]
+            moved = None
+            if peer != addr:
+                if peer is not None and fleet.signing.keys[i] is not None:
+                    moved = addr  # only if a frame in it passes the vehicle's key
+                else:
+                    self.peer[i] = addr
             if self.impair is not None:
-                for _ in range(self.impair.up.submit(fleet.world.time_s, i, data, len(data))):
-                    self._deliver(i, data)
+                payload = (moved, data)
+                for _ in range(self.impair.up.submit(fleet.world.time_s, i, payload, len(data))):
+                    self._deliver(i, payload)
                 continue
+            verified = fleet.signing.verified
             msgs, bad = parse_datagram(parser, data)
             if bad:
                 fleet.counters["rx_bad"][i] += bad
             for m in msgs:
                 _handle(fleet, i, m)
+            if moved is not None and fleet.signing.verified != verified:
+                self.peer[i] = moved
 
-    def _deliver(self, row: int, payload: bytes) -> None:
-        msgs, bad = parse_datagram(self.parsers[row], payload)
+    def _deliver(self, row: int, payload: tuple[tuple[str, int] | None, bytes]) -> None:
+        moved, data = payload
+        fleet = self.fleet
+        verified = fleet.signing.verified
+        msgs, bad = parse_datagram(self.parsers[row], data)
         if bad:
-            self.fleet.counters["rx_bad"][row] += bad
+            fleet.counters["rx_bad"][row] += bad
         for m in msgs:
-            _handle(self.fleet, row, m)
+            _handle(fleet, row, m)
+        if moved is not None and fleet.signing.verified != verified:
+            self.peer[row] = moved
 
     def flush(self) -> None:
         fleet = self.fleet
@@ -570,7 +589,8 @@ class SharedPort(Link):
     """Every vehicle behind one UDP socket, routed by system id.
 
     ``udpout:HOST:PORT``: send everything to that address (the GCS listens there).
-    ``udpin:HOST:PORT``: listen there; send to whoever wrote last.
+    ``udpin:HOST:PORT``: listen there; send to whoever wrote last (with signing on, the last
+    to send a frame that passed a vehicle's key, once there is a peer).
 
     Impaired (:attr:`Link.impair`), every vehicle still has its own link, as behind its
     own radio: each tick's frames are packed into datagrams per vehicle, and an inbound
@@ -613,16 +633,23 @@ class SharedPort(Link):
                 continue
             stats.datagrams_in += 1
             stats.bytes_in += len(data)
-            if self.kind == "udpin":
-                self.peer = addr
+            moved = None
+            if self.kind == "udpin" and self.peer != addr:
+                if self.peer is not None and fleet.signing.active:
+                    moved = addr  # only if a frame in it passes a vehicle's key
+                else:
+                    self.peer = addr
             msgs, bad = parse_datagram(self.parser, data)
             if bad:
                 fleet.counters["rx_bad"][0] += bad
             if self.impair is not None:
-                self._route_impaired(msgs, len(data))
+                self._route_impaired(msgs, len(data), moved)
                 continue
+            verified = fleet.signing.verified
             for m in msgs:
                 self._route(m)
+            if moved is not None and fleet.signing.verified != verified:
+                self.peer = moved
 
     def _route(self, m) -> None:
         fleet = self.fleet
@@ -633,16 +660,18 @@ class SharedPort(Link):
                 self.stats.misaddressed += 1
             else:
                 _handle(fleet, i, m)
-        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT:
+        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and not fleet.signing.active:
+            # every vehicle at once; with signing, each vehicle checks it (the loop below)
             fleet.heartbeat_from(m.get_srcSystem())
             fleet.counters["rx_messages"] += 1
         else:
             for i in range(fleet.n):
                 _handle(fleet, i, m)
 
-    def _route_impaired(self, msgs: list, nbytes: int) -> None:
+    def _route_impaired(self, msgs: list, nbytes: int, moved: tuple[str, int] | None) -> None:
         """One datagram's messages, grouped by the vehicle they are for, each group offered
-        to that vehicle's inbound channel (a datagram of ``nbytes``)."""
+        to that vehicle's inbound channel (a datagram of ``nbytes``; from ``moved``, the
+        reply address if a frame passes the signing check, or None)."""
         fleet = self.fleet
         groups: dict[int, list] = {}
         for m in msgs:
@@ -658,13 +687,17 @@ class SharedPort(Link):
                     groups.setdefault(i, []).append(m)
         now = fleet.world.time_s
         for i, group in groups.items():
-            payload = tuple(group)
+            payload = (moved, tuple(group))
             for _ in range(self.impair.up.submit(now, i, payload, nbytes)):
                 self._deliver(i, payload)
 
     def _deliver(self, row: int, payload: tuple) -> None:
-        for m in payload:
+        moved, msgs = payload
+        verified = self.fleet.signing.verified
+        for m in msgs:
             _handle(self.fleet, row, m)
+        if moved is not None and self.fleet.signing.verified != verified:
+            self.peer = moved
 
     def flush(self) -> None:
         fleet = self.fleet

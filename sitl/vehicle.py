@@ -23,7 +23,10 @@ The physics stays batched in the World; the Fleet only writes
 per vehicle (srcSystem = sysid, srcComponent = 1, MAVLink 2 sequence numbers)
 into that vehicle's outbox; the server sends the outboxes. Telemetry streams
 live in :mod:`sitl.telemetry` (:attr:`Fleet.telemetry`, built here over the same
-states and encoders). This module must not import swarmgcs.
+states and encoders). A vehicle with a MAVLink 2 signing key (:attr:`Fleet.signing`,
+:mod:`sitl.signing`; ``--signing-key`` or SETUP_SIGNING) signs all it sends, and
+:meth:`Fleet.handle` drops, counted, every frame that fails its check before anything
+else looks at it. This module must not import swarmgcs.
 """
 
 from __future__ import annotations
@@ -35,13 +38,14 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import battery, guided, paramtable, prearm
+from sitl import battery, guided, paramtable, prearm, signing
 from sitl.geodesy import LocalTangentPlane
 from sitl.guided import GuidedTargets
 from sitl.modes import MODES, Behaviour, LandedState, Mode, RtlPhase, Target
 from sitl.modes import mode_from_number as _mode_from_number
 from sitl.params import Gains, Limits
 from sitl.paramtable import CASCADE_PARAMS, PARAM_LOOKUP, PARAMS
+from sitl.signing import Signing, Verdict
 from sitl.state import VehicleStates
 from sitl.telemetry import Telemetry
 from sitl.world import Motors, World
@@ -76,6 +80,8 @@ TEXT_MODE_NOT_ARMABLE = "Arm: Mode not armable"
 TEXT_NEED_FIX = "PreArm: Need 3D Fix"
 TEXT_NEED_POSITION = "Arm: Need Position Estimate"
 """The mandatory check (still made on a forced arm) of a mode that needs a position."""
+TEXT_SIGNING_ARMED = "ERROR: Won't setup signing when armed"
+"""SETUP_SIGNING refused while armed (severity WARNING), as GCS_MAVLINK::handle_setup_signing."""
 # The pre-arm checks' own texts are in sitl.prearm and sitl.battery.
 
 # Plain ints for the vectorised code (enum attribute access is slow in 3.11).
@@ -166,6 +172,8 @@ class Fleet:
         self.ltp = ltp
         self.n = n
         self.tick_s = tick_s
+        self.unix_epoch_s = unix_epoch_s
+        """s: the UNIX time that simulated time 0 stands for (SYSTEM_TIME, signing clock)."""
         self.sysids: list[int] = [int(s) for s in sysids]
 
         # One encoder per vehicle; its file is the vehicle's outbox.
@@ -176,6 +184,15 @@ class Fleet:
             mavlink.MAVLink(self.outbox[i], srcSystem=s, srcComponent=AUTOPILOT_COMPONENT)
             for i, s in enumerate(self.sysids)
         ]
+        self.signing = Signing(n, [m.signing for m in self.mav])
+        """MAVLink 2 signing per vehicle (:mod:`sitl.signing`), over the encoders' own state:
+        a vehicle with a key signs every frame it sends and refuses what fails the check."""
+        self._signing_keys = self.signing.keys
+        self._signing_slot = -1
+        """The last whole simulated second the signing clocks were advanced in."""
+        self.on_signing_key: Callable[[int, bytes | None], object] | None = None
+        """Called (row, key or None) when a SETUP_SIGNING changed a vehicle's key (the
+        --state-dir key store listens here)."""
 
         self.states = VehicleStates.boot(
             world.position_enu,
@@ -195,9 +212,11 @@ class Fleet:
                 "rx_misaddressed",
                 "rx_unhandled",
                 "rx_ignored",
+                *signing.REJECT_COUNTERS,
             )
         }
-        """Per vehicle: messages handled, bad frames, wrongly addressed, unhandled, ignored."""
+        """Per vehicle: messages handled, bad frames, wrongly addressed, unhandled, ignored;
+        refused by the signing check: unsigned, bad signature, replayed."""
 
         self.on_param_set: Callable[[int, str, float], object] | None = None
         """Called (row, name under PARAMS, value) for every value a PARAM_SET made current
@@ -224,6 +243,7 @@ class Fleet:
             mavlink.MAVLINK_MSG_ID_PARAM_SET: self._on_param_set,
             mavlink.MAVLINK_MSG_ID_REQUEST_DATA_STREAM: self._on_request_data_stream,
             mavlink.MAVLINK_MSG_ID_TIMESYNC: self._on_timesync,
+            mavlink.MAVLINK_MSG_ID_SETUP_SIGNING: self._on_setup_signing,
         }
         self._commands: dict[int, Callable[[int, VehicleCommand], int]] = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm_disarm,
@@ -274,7 +294,13 @@ class Fleet:
 
     # ---- messages in -----------------------------------------------------------------------
     def handle(self, i: int, msg: mavlink.MAVLink_message) -> bool:
-        """React to one decoded message for vehicle ``i``; False if it was not for us or unknown."""
+        """React to one decoded message for vehicle ``i``; False if it was not for us, unknown,
+        or refused by the signing check (then nothing at all happens: no reply, no change)."""
+        if self._signing_keys[i] is not None:
+            verdict = self.signing.check(i, msg)
+            if verdict is not Verdict.ACCEPTED:
+                self.counters[verdict.counter][i] += 1
+                return False
         target = getattr(msg, "target_system", None)
         if target is not None and target != 0 and target != self.sysids[i]:
             self.counters["rx_misaddressed"][i] += 1
@@ -303,6 +329,49 @@ class Fleet:
     def _on_heartbeat(self, i: int, msg) -> None:
         if msg.get_srcSystem() == self.states.params["SYSID_MYGCS"][i]:
             self.states.gcs_seen[i] = self.now
+
+    # ---- signing -------------------------------------------------------------------------
+    def set_signing_key(self, i: int, key: bytes | None, timestamp: int = 0) -> None:
+        """Vehicle i signs with ``key`` from its next frame on (None or zeros: off); its own
+        timestamp becomes at least ``timestamp`` and the simulated clock's."""
+        self.signing.set_key(i, key, timestamp)
+        self._advance_signing_clock(i)
+
+    def signing_clock(self) -> int:
+        """The signing timestamp of the simulated time now (10 us since 2015-01-01 UTC)."""
+        return signing.timestamp_of_unix(self.unix_epoch_s + self.now)
+
+    def _advance_signing_clock(self, i: int) -> None:
+        if self._signing_keys[i] is not None:
+            self.signing.advance(i, self.signing_clock())
+
+    def _tick_signing(self, now: float) -> None:
+        """Once per simulated second: every vehicle with a key moves its own timestamp up to
+        the simulated clock (ArduPilot's update_signing_timestamp from the GPS time)."""
+        slot = math.floor(now)
+        if slot <= self._signing_slot:
+            return
+        self._signing_slot = slot
+        clock = self.signing_clock()
+        for i, key in enumerate(self._signing_keys):
+            if key is not None:
+                self.signing.advance(i, clock)
+
+    def _on_setup_signing(self, i: int, msg) -> None:
+        # Addressed to this vehicle (handle checked it) and, while it has a key, signed with
+        # that key (the check let it through): no stranger can re-key or unkey it.
+        if self.states.armed[i]:
+            self.text(i, SEVERITY_WARNING, TEXT_SIGNING_ARMED)
+            return
+        key = bytes(msg.secret_key)
+        if len(key) != signing.KEY_BYTES:
+            self.counters["rx_ignored"][i] += 1
+            return
+        new = key if any(key) else None
+        self.set_signing_key(i, new, int(msg.initial_timestamp))
+        if self.on_signing_key is not None:
+            self.on_signing_key(i, new)
+        # No COMMAND_ACK: SETUP_SIGNING is a message, and ArduPilot answers none.
 
     def _on_timesync(self, i: int, msg) -> None:
         if msg.tc1 == 0:  # a request: answer with our clock (ns of simulated time)
@@ -701,6 +770,8 @@ class Fleet:
             self._tick_auto_disarm(now)
         if self._failsafe_check_due(now):
             self._tick_failsafe(now)
+        if self.signing.active:
+            self._tick_signing(now)
         battery.tick(vs, self.world.rotor_speed, self._thrust_coefficient, dt)
 
     @staticmethod

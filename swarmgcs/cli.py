@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "status": ("swarmgcs.link.status", "connect to vehicles and print a table of what was found"),
     "report": ("swarmgcs.report", "write a flight's figures and print its summary"),
     "tui": ("swarmgcs.tui.monitor", "watch vehicles in the TUI without flying a mission"),
+    "keygen": ("swarmgcs.keygen", "write a new MAVLink 2 signing key file"),
+    "signing": ("swarmgcs.signing", "signing setup: give vehicles a signing key, confirm each"),
 }
 
 

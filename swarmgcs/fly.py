@@ -24,6 +24,7 @@ from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
+from swarmgcs.link.signatures import load_key
 from swarmgcs.link.urls import Scheme, parse_urls
 from swarmgcs.runner import Command, Request, Runner
 
@@ -53,6 +54,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=float,
         default=None,
         help="run the embedded SITL and the runner's clock this many times faster (SITL only)",
+    )
+    parser.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing key file (swarmgcs keygen); overrides [swarm] signing_key",
     )
     parser.add_argument("--log-dir", type=Path, default=Path("flights"), help="where logs go")
     parser.add_argument("--no-report", action="store_true", help="skip the figures at the end")
@@ -91,7 +99,11 @@ class EmbeddedSitl:
     """The bundled simulator in a child process (``python -m sitl``)."""
 
     def __init__(
-        self, m: mission_mod.Mission, speedup: float, truth_log: Path | None = None
+        self,
+        m: mission_mod.Mission,
+        speedup: float,
+        truth_log: Path | None = None,
+        signing_key: Path | None = None,
     ) -> None:
         s = m.sitl
         self.count = s.count
@@ -129,6 +141,8 @@ class EmbeddedSitl:
         """The simulator's own truth (every vehicle's true position at 10 Hz), CSV."""
         if truth_log is not None:
             self.argv += ["--truth-log", str(truth_log)]
+        if signing_key is not None:  # every vehicle starts with the ground station's key
+            self.argv += ["--signing-key", str(signing_key)]
         self.proc: subprocess.Popen[str] | None = None
         self.lines: list[str] = []
 
@@ -176,6 +190,8 @@ async def _fly(args: argparse.Namespace) -> int:
         raise FlyError("--speedup runs the embedded SITL faster; real vehicles fly in real time")
     if speedup <= 0:
         raise FlyError(f"--speedup must be greater than 0, not {speedup:g}")
+    key_path = args.signing_key or m.swarm.signing_key_path(Path(args.mission).parent)
+    key = load_key(key_path) if key_path is not None else None
     if urls:
         parse_urls(urls)  # refuse a malformed connection string before anything starts
     else:
@@ -186,7 +202,7 @@ async def _fly(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     sitl = None
     if not urls:
-        sitl = EmbeddedSitl(m, speedup, truth_log=log_dir / "truth.csv")
+        sitl = EmbeddedSitl(m, speedup, truth_log=log_dir / "truth.csv", signing_key=key_path)
         print(
             f"{PROG}: starting the embedded SITL: {sitl.count} vehicles on UDP "
             f"127.0.0.1:{sitl.base_port}-{sitl.base_port + sitl.count - 1}, x{speedup:g}"
@@ -194,7 +210,7 @@ async def _fly(args: argparse.Namespace) -> int:
         sitl.start(log_dir / "sitl.log")
         urls = sitl.urls
     try:
-        return await _fly_connected(args, m, urls, speedup, log_dir, sitl)
+        return await _fly_connected(args, m, urls, speedup, log_dir, sitl, key)
     finally:
         if sitl is not None:
             sitl.stop()
@@ -275,13 +291,37 @@ async def _wait_ready(
         ids = _ready_now(gcs)
         if expected is None or min_vehicles is None or len(ids) < min_vehicles:
             need = f" ([swarm] min_vehicles is {min_vehicles})" if min_vehicles else ""
-            raise FlyError(f"vehicles not ready: {exc}{_missing(ids, expected)}{need}") from None
+            raise FlyError(
+                f"vehicles not ready: {exc}{_missing(ids, expected)}{need}{_unsigned_hint(gcs)}"
+            ) from None
         print(
             f"{PROG}: warning: {len(ids)} of {expected} vehicles ready{_missing(ids, expected)}; "
             f"flying with them ([swarm] min_vehicles is {min_vehicles})",
             file=sys.stderr,
         )
         return ids
+
+
+def _signing_summary(gcs: GroundStation, signed: bool) -> dict:
+    """Whether the flight was signed, and the frames the signing check dropped, in all and
+    by system id (an attacker's, or a vehicle's without the key)."""
+    by_id = gcs.signing_rejected()
+    return {
+        "signed": signed,
+        "rejected_frames": sum(by_id.values()),
+        "rejected_by_id": {str(k): v for k, v in by_id.items()},
+    }
+
+
+def _unsigned_hint(gcs: GroundStation) -> str:
+    """ "; frames from 3, 5 dropped by the signing check ..." when signing kept some out."""
+    ids = sorted(gcs.signing_rejected())
+    if not ids:
+        return ""
+    return (
+        f"; frames from system ids {compact_ids(ids)} were dropped by the signing check "
+        "(unsigned or another key: `swarmgcs signing setup` gives vehicles the key)"
+    )
 
 
 def _missing(ids: list[int], expected: int | None) -> str:
@@ -292,7 +332,7 @@ def _missing(ids: list[int], expected: int | None) -> str:
     return f"; missing {compact_ids(gone)}" if gone else ""
 
 
-async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
+async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
     origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
     # On the embedded SITL mission time is the simulator's own (it may not hold the
     # speed-up asked); real vehicles fly on the wall clock.
@@ -300,7 +340,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
     shared = m.swarm.count or _one_vehicle_each(urls)
     expected = m.sitl.count if sitl is not None else shared
     capacity = _capacity_bytes_s(urls, m.link.baud)
-    plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity)
+    plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity, signed=key is not None)
     gcs = GroundStation(
         urls,
         origin=origin,
@@ -311,6 +351,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
         command_budget=m.link.budget,
         heartbeat_period=1.0 / m.link.heartbeat_rate,
         stream_rates=plan.rates,
+        signing_key=key,
     )
     if plan.note:
         print(f"{PROG}: {plan.note}")
@@ -326,7 +367,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
             for warning in mission_mod.check_feasible(m, len(ids)):
                 print(f"{PROG}: warning: {warning}", file=sys.stderr)
         print(f"{PROG}: {len(ids)} vehicles ready: {ids[0]}..{ids[-1]}")
-        print(f"{PROG}: {mission_mod.describe_budget(len(ids), m.law.T)}")
+        print(f"{PROG}: {mission_mod.describe_budget(len(ids), m.law.T, key is not None)}")
         frame = gcs.origin
         log = FlightLog(
             log_dir,
@@ -361,6 +402,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl) -> int:
                 summary = await runner.run()
             if sitl is not None and sitl.truth_log is not None and sitl.truth_log.exists():
                 _add_truth(summary, sitl.truth_log)
+            summary["signing"] = _signing_summary(gcs, key is not None)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

@@ -25,6 +25,7 @@ import numpy as np
 from swarmgcs import formations
 from swarmgcs.config import ConfigError, Document, build
 from swarmgcs.control import LawError, LawParams
+from swarmgcs.link.signatures import SIGNATURE_BYTES
 
 
 class MissionError(ConfigError):
@@ -48,6 +49,17 @@ class Swarm:
     min_vehicles: int | None = field(default=None, metadata={"min": 1})
     """The fewest vehicles the mission flies on with when some do not answer a command
     (mode, arming, take-off); default: all of them."""
+    signing_key: str | None = None
+    """MAVLink 2 signing key file (32 bytes, ``swarmgcs keygen``; relative to the mission
+    file): every message sent is signed, and frames from the vehicles that are unsigned,
+    signed with another key or replayed are dropped. The embedded SITL gets the same key."""
+
+    def signing_key_path(self, base_dir: Path) -> Path | None:
+        """The key file, relative paths taken from ``base_dir`` (the mission's folder)."""
+        if self.signing_key is None:
+            return None
+        p = Path(self.signing_key).expanduser()
+        return p if p.is_absolute() else base_dir / p
 
 
 @dataclass(frozen=True)
@@ -438,10 +450,11 @@ def check_feasible(mission: Mission, n_vehicles: int) -> list[str]:
     return warnings
 
 
-def link_budget_bytes_per_s(n: int, period_s: float) -> tuple[float, float]:
+def link_budget_bytes_per_s(n: int, period_s: float, signed: bool = False) -> tuple[float, float]:
     """(up, down) bytes/s the mission needs on the radio: one setpoint per vehicle per
     tick plus the GCS heartbeat up; GLOBAL_POSITION_INT at 1/T plus heartbeat and
-    SYS_STATUS at 1 Hz per vehicle down. Frame sizes are measured with pymavlink."""
+    SYS_STATUS at 1 Hz per vehicle down. Frame sizes are measured with pymavlink; signed,
+    every frame carries 13 bytes more."""
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
     mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
@@ -464,6 +477,10 @@ def link_budget_bytes_per_s(n: int, period_s: float) -> tuple[float, float]:
             0x3F, 0x3F, 0x3F, 250, 11800, 1200, 87, 0, 0, 0, 0, 0, 0
         ).pack(mav)
     )
+    if signed:
+        setpoint, heartbeat, position, status = (
+            x + SIGNATURE_BYTES for x in (setpoint, heartbeat, position, status)
+        )
     up = n * setpoint / period_s + heartbeat
     down = n * (position / period_s + heartbeat + status)
     return up, down
@@ -534,15 +551,20 @@ def _frame_bytes() -> dict[str, int]:
     return {name: len(m.pack(mav)) for name, m in msgs.items()}
 
 
-def stream_bytes_per_s(n: int, rates: dict[str, float]) -> float:
+def stream_bytes_per_s(n: int, rates: dict[str, float], signed: bool = False) -> float:
     """Bytes/s ``n`` vehicles send down when each streams ``rates`` (plus its 1 Hz
-    HEARTBEAT); a message the ground station does not know the size of counts 40 bytes."""
+    HEARTBEAT); a message the ground station does not know the size of counts 40 bytes.
+    Signed, every frame carries 13 bytes more."""
     size = _frame_bytes()
-    per = size["HEARTBEAT"] + sum(size.get(k, 40) * r for k, r in rates.items() if r > 0)
+    extra = SIGNATURE_BYTES if signed else 0
+    per = size["HEARTBEAT"] + extra
+    per += sum((size.get(k, 40) + extra) * r for k, r in rates.items() if r > 0)
     return n * per
 
 
-def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> StreamPlan:
+def plan_streams(
+    n: int, period_s: float, capacity_bytes_s: float | None, signed: bool = False
+) -> StreamPlan:
     """The streams for ``n`` vehicles at T = ``period_s`` over a link that carries
     ``capacity_bytes_s`` (None: unknown, a LAN or loopback). The default asks for position
     at 2/T and status at 1-2 Hz. When that does not fit in 80 % of the capacity, position
@@ -557,7 +579,7 @@ def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> Str
     if capacity_bytes_s is None:
         return StreamPlan(rich, False, "")
     usable = 0.8 * capacity_bytes_s
-    down = stream_bytes_per_s(n, rich)
+    down = stream_bytes_per_s(n, rich, signed)
     if down <= usable:
         return StreamPlan(
             rich, False, f"link budget: {down / 1000:.1f} of {usable / 1000:.1f} kB/s"
@@ -569,8 +591,8 @@ def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> Str
         "EXTENDED_SYS_STATE": 0.5,
         **{name: 0.0 for name in UNNEEDED_STREAMS},
     }
-    up, _ = link_budget_bytes_per_s(n, period_s)
-    need = max(up, stream_bytes_per_s(n, lean))
+    up, _ = link_budget_bytes_per_s(n, period_s, signed)
+    need = max(up, stream_bytes_per_s(n, lean, signed))
     note = (
         f"link budget tight: {n} vehicles at T = {period_s:g} s need {need / 1000:.1f} kB/s "
         f"of {usable / 1000:.1f} usable: position asked at {1.0 / period_s:g} Hz, status "
@@ -581,8 +603,8 @@ def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> Str
         while (
             t < 60.0
             and max(
-                link_budget_bytes_per_s(n, t)[0],
-                stream_bytes_per_s(n, {**lean, "GLOBAL_POSITION_INT": 1.0 / t}),
+                link_budget_bytes_per_s(n, t, signed)[0],
+                stream_bytes_per_s(n, {**lean, "GLOBAL_POSITION_INT": 1.0 / t}, signed),
             )
             > usable
         ):
@@ -591,12 +613,12 @@ def plan_streams(n: int, period_s: float, capacity_bytes_s: float | None) -> Str
     return StreamPlan(lean, True, note)
 
 
-def describe_budget(n: int, period_s: float) -> str:
-    up, down = link_budget_bytes_per_s(n, period_s)
+def describe_budget(n: int, period_s: float, signed: bool = False) -> str:
+    up, down = link_budget_bytes_per_s(n, period_s, signed)
     radio = 5760.0  # bytes/s a 57.6 kbaud telemetry radio carries
     share = max(up, down) / radio
     note = "" if share < 1 else f" (more than one 57.6 kbaud radio carries: x{share:.1f})"
     return (
         f"link budget: {n} vehicles at T = {period_s:g} s need {up / 1000:.1f} kB/s up, "
-        f"{down / 1000:.1f} kB/s down{note}"
+        f"{down / 1000:.1f} kB/s down{' (signed)' if signed else ''}{note}"
     )

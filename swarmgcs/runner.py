@@ -35,7 +35,7 @@ from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
 from swarmgcs.link.commands import REASON_SEVERITY, CommandError, MavResult
 from swarmgcs.link.fleet import FleetError, FleetResult, error_reason
-from swarmgcs.link.gcs import GroundStation
+from swarmgcs.link.gcs import EventKind, GroundStation, LinkEvent
 from swarmgcs.link.modes import ModeIntent
 from swarmgcs.link.state import PositionGate
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
@@ -174,6 +174,12 @@ class Runner:
         self._texts_seen = 0
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
+        self._rejected: dict[int, str] = {}
+        """Vehicle id -> why its frames began to be dropped by the signing check, not yet
+        told (from the link's SIGNING_REJECTED events, including those before the mission)."""
+        for ev in self.gcs.events:
+            self._on_link_event(ev)
+        self.gcs.subscribe(self._on_link_event)
 
     # ---- time and events -------------------------------------------------------------
     @property
@@ -844,9 +850,21 @@ class Runner:
                 **blocks,
             )
 
+    def _on_link_event(self, ev: LinkEvent) -> None:
+        if ev.kind is EventKind.SIGNING_REJECTED:
+            self._rejected[ev.sysid] = ev.detail.split("(", 1)[-1].rstrip(")")
+
     def relay_statustext(self) -> None:
         """The vehicles' warnings and errors (STATUSTEXT, WARNING or worse) since the last
-        call, grouped by text: to the terminal and the event log (the TUI reads them itself)."""
+        call, grouped by text, and the system ids whose frames began to be dropped by the
+        signing check: to the terminal and the event log (the TUI reads them itself)."""
+        if self._rejected:
+            rejected, self._rejected = self._rejected, {}
+            self.emit(
+                "signing_rejected",
+                "frames dropped by the signing check: " + grouped_lines(rejected),
+                sysids=sorted(rejected),
+            )
         fresh = self.gcs.statustext_after(self._texts_seen)
         self._texts_seen = self.gcs.statustext_total
         by_text: dict[str, list[int]] = {}

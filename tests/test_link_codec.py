@@ -138,18 +138,58 @@ def test_frames_survive_surrounding_garbage_in_a_stream(pre, post):
 
 def test_signed_frames_round_trip_and_strangers_are_refused():
     key = os.urandom(32)
-    gcs = Codec(signing_key=key, accept_unsigned=False)
+    gcs = Codec(signing_key=key)
     veh = Codec(system_id=3, component_id=1, signing_key=key)
     hb = mav.MAVLink_heartbeat_message(2, 3, 0x81, 4, 4, 3)
     f = veh.encode(hb)
     assert f[2] & mav.MAVLINK_IFLAG_SIGNED and len(f) == 21 + 13
-    assert [m.get_type() for m in gcs.decode(f)] == ["HEARTBEAT"]
-    stranger = Codec(system_id=4, component_id=1, signing_key=os.urandom(32))
-    assert gcs.decode(stranger.encode(hb)) == []
-    assert gcs.decode(Codec(system_id=5, component_id=1).encode(hb)) == []  # unsigned
-    assert gcs.bad_frames == 2
+    (m,) = gcs.decode(f)
+    assert m.get_type() == "HEARTBEAT" and m.get_signed()
+    stranger = Codec(system_id=3, component_id=1, signing_key=os.urandom(32))
+    assert gcs.decode(stranger.encode(hb)) == []  # another key
+    assert gcs.decode(Codec(system_id=3, component_id=1).encode(hb)) == []  # unsigned
+    assert gcs.decode(f) == []  # the same frame again: a replay
+    tampered = bytearray(veh.encode(hb))
+    tampered[-1] ^= 1
+    assert gcs.decode(bytes(tampered)) == []
+    st = gcs.stats(3, 1)
+    assert (st.received, st.signed, st.bad_signature, st.unsigned, st.replayed) == (1, 1, 2, 1, 1)
+    assert st.rejected == gcs.rejected_frames == 4
+    assert [x.get_type() for x in gcs.decode(veh.encode(hb))] == ["HEARTBEAT"]
     with pytest.raises(ValueError, match="32 bytes"):
         Codec(signing_key=b"short")
+
+
+def test_a_wrongly_signed_frame_from_the_future_does_not_lock_a_vehicle_out():
+    # pymavlink's own check stores the timestamp before checking the signature
+    key = os.urandom(32)
+    gcs = Codec(signing_key=key)
+    veh = Codec(system_id=3, component_id=1, signing_key=key)
+    hb = mav.MAVLink_heartbeat_message(2, 3, 0x81, 4, 4, 3)
+    assert len(gcs.decode(veh.encode(hb))) == 1
+    forger = Codec(system_id=3, component_id=1, signing_key=os.urandom(32))
+    forger.mav.signing.timestamp = veh.mav.signing.timestamp + 10**12
+    assert gcs.decode(forger.encode(hb)) == []
+    assert len(gcs.decode(veh.encode(hb))) == 1
+
+
+def test_without_require_signed_every_frame_is_kept_and_counted():
+    key = os.urandom(32)
+    setup = Codec(signing_key=key, require_signed=False)
+    hb = mav.MAVLink_heartbeat_message(2, 3, 0x81, 4, 4, 3)
+    assert len(setup.decode(Codec(system_id=7, component_id=1).encode(hb))) == 1
+    other = Codec(system_id=7, component_id=1, signing_key=os.urandom(32))
+    assert len(setup.decode(other.encode(hb))) == 1
+    st = setup.stats(7, 1)
+    assert (st.received, st.unsigned, st.bad_signature, st.rejected) == (2, 1, 1, 0)
+
+
+def test_radio_status_is_taken_unsigned_as_ardupilot_does():
+    gcs = Codec(signing_key=os.urandom(32))
+    radio = Codec(system_id=51, component_id=68)
+    rs = mav.MAVLink_radio_status_message(200, 180, 90, 10, 20, 0, 0)
+    assert [m.get_type() for m in gcs.decode(radio.encode(rs))] == ["RADIO_STATUS"]
+    assert gcs.rejected_frames == 0
 
 
 def test_mavlink1_frames_are_understood():
@@ -176,6 +216,9 @@ def test_batch_setpoint_encoding_is_byte_for_byte_pymavlink(signed):
     sysid = rng.integers(1, 251, n)
     comp = np.ones(n, dtype=int)
     seqs = [(250 + i) % 256 for i in range(n)]
+    if signed:  # pymavlink signing from the same timestamp, + 1 per frame
+        ref.signing.secret_key, ref.signing.sign_outgoing = key, True
+        ref.signing.timestamp = ours.mav.signing.timestamp
     frames = ours.encode_setpoints(seqs, sysid, comp, 12345, 6, 0x0DC0, lat, lon, alt, vx, vy, vz)
     parser = mav.MAVLink(None)
     for i, f in enumerate(frames):
@@ -187,12 +230,10 @@ def test_batch_setpoint_encoding_is_byte_for_byte_pymavlink(signed):
             seqs[i],
         )
         assert m.vx == pytest.approx(vx[i], rel=1e-6) and m.type_mask == 0x0DC0
-        if not signed:
-            ref.seq = seqs[i]
-            want = mav.MAVLink_set_position_target_global_int_message(
-                12345, int(sysid[i]), 1, 6, 0x0DC0, int(lat[i]), int(lon[i]),
-                float(alt[i]), float(vx[i]), float(vy[i]), float(vz[i]), 0, 0, 0, 0, 0,
-            ).pack(ref)  # fmt: skip
-            assert f == want
-        else:
-            assert f[2] & mav.MAVLINK_IFLAG_SIGNED
+        ref.seq = seqs[i]
+        want = mav.MAVLink_set_position_target_global_int_message(
+            12345, int(sysid[i]), 1, 6, 0x0DC0, int(lat[i]), int(lon[i]),
+            float(alt[i]), float(vx[i]), float(vy[i]), float(vz[i]), 0, 0, 0, 0, 0,
+        ).pack(ref)  # fmt: skip
+        assert f == want
+        assert bool(f[2] & mav.MAVLINK_IFLAG_SIGNED) == signed

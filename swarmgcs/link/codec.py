@@ -3,19 +3,23 @@
 Bytes in, messages out; messages in, bytes out. No sockets, no clock, no threads: the
 transports hand it datagrams or stream chunks and send what it returns, and tests use it
 with plain bytes. It frames the bytes itself (pymavlink's byte-at-a-time parser is
-bypassed), lets pymavlink check CRC and signature and build the message, and keeps per
+bypassed), lets pymavlink check the CRC and build the message, checks signatures itself
+(:mod:`.signatures`, with a key), and keeps per
 source (system id, component id) the count of frames received and of frames missing from
 gaps in the sequence numbers. Bad input is counted and dropped, never raised.
 """
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mav
+
+from .signatures import UNSIGNED_ALLOWED, StreamCheck, Verdict, timestamp_of
 
 try:  # pymavlink's own fast CRC, when present
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
@@ -32,7 +36,6 @@ _SIGNED = mav.MAVLINK_IFLAG_SIGNED
 _SIG_LEN = mav.MAVLINK_SIGNATURE_BLOCK_LEN  # 13
 _V2_OVERHEAD = mav.HEADER_LEN_V2 + 2  # 10-byte header + CRC
 _V1_OVERHEAD = mav.HEADER_LEN_V1 + 2
-_SIGNING_EPOCH = 1420070400  # 2015-01-01, in Unix seconds
 
 
 _SP = mav.MAVLink_set_position_target_global_int_message
@@ -70,6 +73,16 @@ class SourceStats:
     """Frames missing from gaps in the sequence (mod 256)."""
     last_seq: int = -1
     """Sequence number of the newest frame (-1 before the first)."""
+    signed: int = 0
+    """With signing on: frames correctly signed."""
+    unsigned: int = 0
+    """With signing on: frames without a signature."""
+    bad_signature: int = 0
+    """With signing on: frames signed with another key or changed on the way."""
+    replayed: int = 0
+    """With signing on: correctly signed frames not newer than their stream's last."""
+    rejected: int = 0
+    """Frames of this source dropped by the signing check (not in ``received``)."""
 
     @property
     def loss(self) -> float:
@@ -92,14 +105,17 @@ class Codec:
         *,
         signing_key: bytes | None = None,
         link_id: int = 0,
-        accept_unsigned: bool = True,
+        require_signed: bool = True,
     ) -> None:
         if not 1 <= system_id <= 255:
             raise ValueError(f"system id {system_id} is outside 1-255")
         self.system_id = system_id
         self.component_id = component_id
         self._mav = mav.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
-        self._mav.robust_parsing = True
+        """Encodes (and signs, with a key) what we send."""
+        self._rx = mav.MAVLink(None)
+        """Decodes what comes in; it never holds a key (signatures are :attr:`signing`'s)."""
+        self._rx.robust_parsing = True
         self._seq = 0
         self.sources: dict[int, SourceStats] = {}
         """Per-source statistics, keyed by ``source_key(sysid, compid)``."""
@@ -107,16 +123,26 @@ class Codec:
         self.frames_out = 0
         self.bytes_out = 0
         self.bad_frames = 0
-        """Candidate frames that failed their CRC, signature or payload checks."""
+        """Candidate frames that failed their CRC or payload checks."""
         self.bad_bytes = 0
         """Bytes dropped: garbage between frames, truncated frames, rejected frames."""
         self.unknown_messages = 0
         """Well-formed frames of a message id the dialect does not know."""
+        self.signing: StreamCheck | None = None
+        """The check of incoming signatures (None: signing off)."""
+        self.require_signed = require_signed
+        """With a key: drop frames that are unsigned (but UNSIGNED_ALLOWED), wrongly signed
+        or replayed. False (``swarmgcs signing setup``): keep them, only count them."""
+        self.rejected_frames = 0
+        """Frames dropped by the signing check (per source in ``sources``)."""
+        self.new_rejected_sources: list[int] = []
+        """Source keys whose first frame was dropped by the signing check, in order; the
+        ground station takes them out to tell the operator once per source."""
         if signing_key is not None:
-            self.set_signing(signing_key, link_id=link_id, accept_unsigned=accept_unsigned)
+            self.set_signing(signing_key, link_id=link_id, require_signed=require_signed)
 
     # ---------------------------------------------------------------- signing
-    def set_signing(self, key: bytes, *, link_id: int = 0, accept_unsigned: bool = True) -> None:
+    def set_signing(self, key: bytes, *, link_id: int = 0, require_signed: bool = True) -> None:
         """Sign what we send with a 32-byte key (MAVLink 2 signing) and check what we get."""
         if len(key) != 32:
             raise ValueError(f"a MAVLink signing key has 32 bytes, not {len(key)}")
@@ -124,8 +150,14 @@ class Codec:
         s.secret_key = bytes(key)
         s.link_id = link_id
         s.sign_outgoing = True
-        s.timestamp = max(s.timestamp, int((time.time() - _SIGNING_EPOCH) * 100_000))
-        s.allow_unsigned_callback = (lambda _mav, _msgid: True) if accept_unsigned else None
+        s.timestamp = max(s.timestamp, timestamp_of(time.time()))
+        self.signing = StreamCheck(key, s.timestamp)
+        self.require_signed = require_signed
+
+    @property
+    def signed(self) -> bool:
+        """True when we sign what we send."""
+        return self.signing is not None
 
     # ---------------------------------------------------------------- encode
     def encode(self, msg: MAVLinkMessage, seq: int | None = None) -> bytes:
@@ -139,6 +171,8 @@ class Codec:
             seq = self._seq
             self._seq = (seq + 1) & 0xFF
         m.seq = seq
+        if self.signing is not None and m.signing.timestamp < self.signing.timestamp:
+            m.signing.timestamp = self.signing.timestamp  # never behind what we heard
         buf = msg.pack(m)
         self.frames_out += 1
         self.bytes_out += len(buf)
@@ -162,9 +196,10 @@ class Codec:
         """Many SET_POSITION_TARGET_GLOBAL_INT frames at once, byte for byte what pymavlink
         packs (the dialect's field order and CRC extra), from arrays: the header and payload
         of all frames are laid out by numpy, then each frame gets its CRC. Velocities NED
-        m/s; accelerations, yaw and yaw rate zero. Signed links take pymavlink's path."""
+        m/s; accelerations, yaw and yaw rate zero. With a key each frame is signed as
+        pymavlink's ``sign_packet`` does it (link id, timestamp + 1 per frame, SHA-256)."""
         n = len(seqs)
-        if self._mav.signing.sign_outgoing or coordinate_frame == 0:
+        if coordinate_frame == 0:
             # (frame 0 would end the payload in zeros, which MAVLink 2 truncates)
             return [
                 self.encode(
@@ -210,10 +245,27 @@ class Codec:
         a["target_system"] = target_system
         a["target_component"] = target_component
         a["coordinate_frame"] = coordinate_frame
-        raw = a.tobytes()
         size = _SP_DTYPE.itemsize
         extra = _SP.crc_extra
         out = []
+        if self.signing is not None:
+            a["h2"] = _SIGNED
+            raw = a.tobytes()
+            sg = self._mav.signing
+            key, link = sg.secret_key, bytes((sg.link_id,))
+            stamp = max(sg.timestamp, self.signing.timestamp)
+            sha256 = hashlib.sha256
+            for off in range(0, n * size, size):
+                body = raw[off : off + size]
+                f = body + _crc(body[1:], extra).to_bytes(2, "little") + link
+                f += stamp.to_bytes(6, "little")
+                out.append(f + sha256(key + f).digest()[:6])
+                stamp += 1
+            sg.timestamp = stamp
+            self.frames_out += n
+            self.bytes_out += n * (size + 2 + _SIG_LEN)
+            return out
+        raw = a.tobytes()
         for off in range(0, n * size, size):
             body = raw[off : off + size]
             out.append(body + _crc(body[1:], extra).to_bytes(2, "little"))
@@ -289,7 +341,7 @@ class Codec:
 
     def _decode_frame(self, frame: bytearray, whole_datagram: bool) -> MAVLinkMessage | None:
         try:
-            m = self._mav.decode(frame)
+            m = self._rx.decode(frame)
         except Exception:  # MAVError, struct.error, bad field values: all garbage to us
             self.bad_frames += 1
             self.bad_bytes += len(frame)
@@ -308,12 +360,39 @@ class Codec:
         st = self.sources.get(key)
         if st is None:
             st = self.sources[key] = SourceStats()
-        elif st.last_seq >= 0:
+        if self.signing is not None and not self._signature_ok(m, frame, h, st):
+            return None
+        if st.last_seq >= 0:
             st.lost += (h.seq - st.last_seq - 1) & 0xFF
         st.last_seq = h.seq
         st.received += 1
         self.frames_in += 1
         return m
+
+    def _signature_ok(self, m: MAVLinkMessage, frame: bytearray, h, st: SourceStats) -> bool:
+        """Check a decoded frame's signature; count the verdict on its source. False: drop."""
+        verdict = self.signing.check(frame, h.srcSystem, h.srcComponent)  # type: ignore[union-attr]
+        if verdict is Verdict.SIGNED:
+            st.signed += 1
+            m._signed = True
+            m._link_id = frame[-13]
+            return True
+        if verdict is Verdict.UNSIGNED:
+            st.unsigned += 1
+            if h.msgId in UNSIGNED_ALLOWED:
+                return True
+        elif verdict is Verdict.BAD_SIGNATURE:
+            st.bad_signature += 1
+        else:
+            st.replayed += 1
+        if not self.require_signed:
+            return True
+        st.rejected += 1
+        if st.rejected == 1:
+            self.new_rejected_sources.append(source_key(h.srcSystem, h.srcComponent))
+        self.rejected_frames += 1
+        self.bad_bytes += len(frame)
+        return False
 
     def stats(self, system_id: int, component_id: int = 1) -> SourceStats:
         """Statistics of one source (zeros when never heard)."""

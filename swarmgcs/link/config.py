@@ -62,6 +62,9 @@ class LinkConfig:
     reason_grace: float = 0.3
     """After a refusal, wait this long for the vehicle's STATUSTEXT when none came before."""
     signing_key: bytes | None = None
-    """MAVLink 2 signing key (32 bytes); None sends unsigned."""
+    """MAVLink 2 signing key (32 bytes); None sends unsigned and checks nothing."""
+    require_signed: bool = True
+    """With a key: every vehicle is expected to sign, so unsigned, wrongly signed and
+    replayed frames are dropped (counted per vehicle). False only to set keys up."""
     auto_origin: bool = True
     """Without a mission origin, take the first vehicle's home as the origin."""

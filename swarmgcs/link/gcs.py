@@ -85,6 +85,9 @@ class EventKind(Enum):
     REROUTED = "rerouted"
     DUPLICATE_ID = "duplicate_id"
     """One system id heard on several connections: different vehicles sharing an id."""
+    SIGNING_REJECTED = "signing_rejected"
+    """Frames with this system id started to be dropped by the signing check (once per
+    system and component): an attacker, or a vehicle without our key."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -233,7 +236,10 @@ class GroundStation:
         if codec is None:
             cfg = self.config
             codec = self.codecs[network] = Codec(
-                cfg.system_id, cfg.component_id, signing_key=cfg.signing_key
+                cfg.system_id,
+                cfg.component_id,
+                signing_key=cfg.signing_key,
+                require_signed=cfg.require_signed,
             )
         return codec
 
@@ -518,6 +524,30 @@ class GroundStation:
             if st is not None:
                 t.store["packets_received"][r] = st.received
                 t.store["packets_lost"][r] = st.lost
+                t.store["signing_rejected"][r] = st.rejected
+        self._tell_rejected(now)
+
+    def _tell_rejected(self, now: float) -> None:
+        """One SIGNING_REJECTED event per source whose frames began to be dropped."""
+        for network, codec in self.codecs.items():
+            fresh, codec.new_rejected_sources = codec.new_rejected_sources, []
+            for key in fresh:
+                st = codec.sources[key]
+                why = ", ".join(
+                    f"{n} {what}"
+                    for n, what in (
+                        (st.unsigned, "unsigned"),
+                        (st.bad_signature, "with another key"),
+                        (st.replayed, "replayed"),
+                    )
+                    if n
+                )
+                self._emit(
+                    EventKind.SIGNING_REJECTED,
+                    (network << 8) | (key >> 8),
+                    now,
+                    f"component {key & 0xFF}: frames dropped by the signing check ({why})",
+                )
 
     async def _keepalive_loop(self) -> None:
         await self._periodic(self.setpoints.keepalive_step(), self.setpoints.keepalive_tick)
@@ -582,6 +612,11 @@ class GroundStation:
         if peer is None:
             raise UnknownVehicleError(sysid)
         return peer
+
+    def send(self, sysid: int, msg: MAVLinkMessage) -> None:
+        """Send one message to a vehicle on the link it was last heard on (no answer is
+        waited for: commands and parameters have their own calls)."""
+        self._route(sysid).send(msg)
 
     async def wait_until(
         self, predicate: Callable[[], bool], timeout: float, poll: float = 0.05
@@ -748,12 +783,24 @@ class GroundStation:
             "frames_out": sum(c.frames_out for c in cs),
             "bad_frames": sum(c.bad_frames for c in cs),
             "bad_bytes": sum(c.bad_bytes for c in cs),
+            "signing_rejected": sum(c.rejected_frames for c in cs),
             "ignored_messages": self.ignored_messages,
             "handler_errors": self.handler_errors,
             "send_errors": sum(conn.send_errors for conn in self.connections),
             "bytes_in": sum(conn.bytes_in for conn in self.connections),
             "bytes_out": sum(conn.bytes_out for conn in self.connections),
         }
+
+    def signing_rejected(self) -> dict[int, int]:
+        """Vehicle id (network * 256 + system id) -> frames with that id the signing check
+        dropped, for every id it dropped any of (heard as a vehicle or not)."""
+        out: dict[int, int] = {}
+        for net, codec in self.codecs.items():
+            for key, st in codec.sources.items():
+                if st.rejected:
+                    vid = (net << 8) | (key >> 8)
+                    out[vid] = out.get(vid, 0) + st.rejected
+        return out
 
     def local_addresses(self) -> list[Any]:
         """The bound address of each connection (to learn a udpin port opened as 0)."""

@@ -163,6 +163,8 @@ class VehicleState:
     lost: bool
     packet_loss: float
     rates: dict[str, float]
+    signing_rejected: int = 0
+    """Frames with its system id dropped by the signing check (an attacker, or no key)."""
 
     @property
     def mode_label(self) -> str:
@@ -223,6 +225,9 @@ class VehicleTable:
     streams_requested = Column(np.bool_, False, "Its telemetry streams have been asked for")
     packets_received = Column(np.int64, 0, "Frames received (from sequence numbers)")
     packets_lost = Column(np.int64, 0, "Frames lost (sequence gaps)")
+    signing_rejected = Column(
+        np.int64, 0, "Frames dropped by the signing check: unsigned, another key, replayed"
+    )
     counts = Column(
         np.int64, 0, "Messages received per TRACKED_MESSAGES type", shape=(len(TRACKED_MESSAGES),)
     )
@@ -392,6 +397,7 @@ class VehicleTable:
             lost=bool(c["lost"][r]),
             packet_loss=lost / (rec + lost) if rec + lost else 0.0,
             rates={name: float(c["rates"][r, k]) for k, name in enumerate(TRACKED_MESSAGES)},
+            signing_rejected=int(c["signing_rejected"][r]),
         )
 
     def states(self, sysids: Sequence[int] | None = None) -> list[VehicleState]:

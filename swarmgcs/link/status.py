@@ -14,10 +14,14 @@ import contextlib
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TextIO
+
+from swarmgcs.ids import compact_ids
 
 from .commands import LinkError
 from .gcs import GroundStation
+from .signatures import SigningKeyError, load_key
 from .state import VehicleState
 from .urls import URLError, parse_urls
 
@@ -54,6 +58,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--system-id", type=int, default=255, help="our MAVLink system id (default 255)"
     )
     parser.add_argument(
+        "--signing-key",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="MAVLink 2 signing key file: sign what we send, drop what vehicles send unsigned "
+        "or signed with another key (the REJECTED column counts it)",
+    )
+    parser.add_argument(
         "--no-streams",
         action="store_true",
         help="do not ask the vehicles for telemetry streams (only listen)",
@@ -68,12 +80,18 @@ def _fmt(value: float, spec: str, missing: str = "-") -> str:
     )
 
 
-def format_table(states: Sequence[VehicleState], now: float) -> str:
-    """The status table: one line per vehicle."""
+def format_table(
+    states: Sequence[VehicleState], now: float, rejected: dict[int, int] | None = None
+) -> str:
+    """The status table: one line per vehicle. With ``rejected`` (signing on: vehicle id ->
+    frames the signing check dropped) a REJECTED column, and a line for the ids that are
+    not vehicles heard (an attacker's, or a vehicle's without the key)."""
     header = (
         f"{'SYSID':>5} {'AUTOPILOT':<9} {'MODE':<12} {'ARMED':<5} {'GPS':<5} {'SATS':>4} "
         f"{'BATT V':>6} {'BATT%':>5} {'LAT':>11} {'LON':>12} {'ALT m':>7} {'HEARD':>7}"
     )
+    if rejected is not None:
+        header += f" {'REJECTED':>8}"
     lines = [header]
     for s in states:
         sats = str(s.satellites) if s.satellites >= 0 else "-"
@@ -85,15 +103,24 @@ def format_table(states: Sequence[VehicleState], now: float) -> str:
             f"{'yes' if s.armed else 'no':<5} {_GPS_FIX.get(s.gps_fix, str(s.gps_fix)):<5} "
             f"{sats:>4} {_fmt(s.battery_voltage, '.2f'):>6} {_fmt(s.battery_remaining, '.0f'):>5} "
             f"{_fmt(s.lat, '.7f'):>11} {_fmt(s.lon, '.7f'):>12} {_fmt(s.alt_rel, '.2f'):>7} "
-            f"{heard_txt:>7}"
+            f"{heard_txt:>7}" + ("" if rejected is None else f" {rejected.get(s.sysid, 0):>8}")
         )
     n = len(states)
     lines.append(f"{n} vehicle{'s' if n != 1 else ''} found")
+    strangers = {k: v for k, v in (rejected or {}).items() if k not in {s.sysid for s in states}}
+    if strangers:
+        lines.append(
+            f"signing check dropped {sum(strangers.values())} frames from system ids not heard "
+            f"signed: {compact_ids(strangers)}"
+        )
     return "\n".join(lines)
 
 
 async def _status(args: argparse.Namespace, urls, out: TextIO) -> int:
-    gcs = GroundStation(urls, system_id=args.system_id, request_streams=not args.no_streams)
+    key = load_key(args.signing_key) if args.signing_key is not None else None
+    gcs = GroundStation(
+        urls, system_id=args.system_id, request_streams=not args.no_streams, signing_key=key
+    )
     async with gcs:
         if args.count:
             with contextlib.suppress(TimeoutError):  # print what was found anyway
@@ -105,7 +132,8 @@ async def _status(args: argparse.Namespace, urls, out: TextIO) -> int:
             if gcs.first_duplicate is not None and not warned:
                 print(f"swarmgcs status: warning: {gcs.describe_duplicates()}", file=sys.stderr)
                 warned = True
-            text = format_table(gcs.table.states(), gcs.now())
+            rejected = gcs.signing_rejected() if key is not None else None
+            text = format_table(gcs.table.states(), gcs.now(), rejected)
             if args.watch:
                 out.write("\x1b[H\x1b[2J")
             out.write(text + "\n")
@@ -123,6 +151,6 @@ def run(args: argparse.Namespace) -> int:
         return 2
     try:
         return asyncio.run(_status(args, urls, sys.stdout))
-    except LinkError as exc:
+    except (LinkError, SigningKeyError) as exc:
         print(f"swarmgcs status: {exc}", file=sys.stderr)
         return 2

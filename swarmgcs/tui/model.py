@@ -156,6 +156,8 @@ class Snapshot:
     to_goal_m: np.ndarray
     packet_loss: np.ndarray
     """fraction 0..1."""
+    signing_rejected: np.ndarray
+    """Frames with the vehicle's system id dropped by the signing check (0 unsigned links)."""
     heard_s: np.ndarray
     """s since the vehicle's last message (NaN: never heard)."""
     lost: np.ndarray
@@ -294,6 +296,7 @@ _LINK_TEXT = {
     "streams_failed": (2, "no telemetry streams from vehicles {ids}"),
     "origin": (1, "mission origin from vehicle {ids}"),
     "rerouted": (1, "vehicles {ids} heard on another link"),
+    "signing_rejected": (3, "frames as {ids} dropped by the signing check (no or wrong key)"),
 }
 
 
@@ -549,6 +552,7 @@ class LiveSource:
             battery_pct=battery,
             to_goal_m=np.linalg.norm(position - goal, axis=1),
             packet_loss=np.array(table.packet_loss[rows], dtype=float),
+            signing_rejected=np.array(table.signing_rejected[rows], dtype=np.int64),
             heard_s=heard,
             lost=lost,
             state=state,
@@ -664,6 +668,7 @@ def demo_snapshot(
         battery_pct=battery,
         to_goal_m=np.linalg.norm(position - goal, axis=1),
         packet_loss=loss,
+        signing_rejected=np.zeros(n, dtype=np.int64),
         heard_s=heard,
         lost=lost,
         state=state,

@@ -17,8 +17,10 @@ from __future__ import annotations
 import argparse
 import asyncio
 import sys
+from pathlib import Path
 
 from swarmgcs.link.gcs import GroundStation
+from swarmgcs.link.signatures import load_key
 from swarmgcs.link.urls import parse_urls
 
 from .commands import SAFE_COMMANDS, LinkCommands
@@ -35,6 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="mission frame origin (default: the first vehicle's home)")
     parser.add_argument("--system-id", type=int, default=255,
                         help="our MAVLink system id (default 255, as ArduPilot's MAV_GCS_SYSID)")
+    parser.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
+                        help="MAVLink 2 signing key file: sign commands, drop unsigned or "
+                        "wrongly signed frames (counted per vehicle)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -44,18 +49,23 @@ def run(args: argparse.Namespace) -> int:
         if args.origin:
             lat, lon, alt = (float(x) for x in args.origin.split(","))
             origin = (lat, lon, alt)
-    except ValueError as exc:
+        key = load_key(args.signing_key) if args.signing_key is not None else None
+    except ValueError as exc:  # SigningKeyError is one too
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
-    return asyncio.run(monitor(args.connect, origin=origin, system_id=args.system_id))
+    return asyncio.run(
+        monitor(args.connect, origin=origin, system_id=args.system_id, signing_key=key)
+    )
 
 
 async def monitor(urls: str, *, origin=None, system_id: int = 255, headless: bool = False,
-                  size: tuple[int, int] | None = None) -> int:
+                  size: tuple[int, int] | None = None, signing_key: bytes | None = None) -> int:
     from .app import SwarmApp
     from .model import LiveSource
 
-    async with GroundStation(urls, origin=origin, system_id=system_id) as gcs:
+    async with GroundStation(
+        urls, origin=origin, system_id=system_id, signing_key=signing_key
+    ) as gcs:
         source = LiveSource(gcs)
         commands = LinkCommands(gcs, on_event=source.feed.push_runner, clock=source.now)
         app = SwarmApp(source, commands, allowed=commands.allowed)

@@ -566,6 +566,7 @@ COLUMNS: tuple[Column, ...] = (
     Column("speed", "m/s", 5),
     Column("goal", "goal m", 6),
     Column("loss", "loss%", 5),
+    Column("rej", "rej", 4),
     Column("heard", "heard s", 7),
 )
 _FIX = {0: "--", 1: "no", 2: "2D", 3: "3D", 4: "DG", 5: "RF", 6: "RX"}
@@ -588,6 +589,7 @@ def _sort_key(snap: Snapshot, key: str) -> np.ndarray:
         "speed": snap.speed,
         "goal": snap.to_goal_m,
         "loss": snap.packet_loss,
+        "rej": snap.signing_rejected,
         "heard": snap.heard_s,
     }[key]
     return np.where(np.isfinite(col), col, np.inf)
@@ -597,6 +599,11 @@ def sort_order(snap: Snapshot, key: str, reverse: bool = False) -> np.ndarray:
     """Row indices of the snapshot sorted by a column (ties by id; unknown values last)."""
     order = np.lexsort((snap.sysid, _sort_key(snap, key)))
     return order[::-1] if reverse else order
+
+
+def _rejected(n: int) -> str:
+    """Frames dropped by the signing check, in four cells: '-' for none, 9999+ beyond."""
+    return "-" if n == 0 else (str(n) if n < 10_000 else "9999+")
 
 
 def format_row(snap: Snapshot, i: int) -> list[str]:
@@ -614,6 +621,7 @@ def format_row(snap: Snapshot, i: int) -> list[str]:
         _fmt(float(snap.speed[i]), 1),
         _fmt(float(snap.to_goal_m[i]), 2),
         _fmt(100.0 * float(snap.packet_loss[i]), 1),
+        _rejected(int(snap.signing_rejected[i])),
         _fmt(float(snap.heard_s[i]), 2),
     ]
 
