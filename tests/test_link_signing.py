@@ -55,11 +55,16 @@ def test_keygen_from_a_passphrase_gives_mavproxys_key(tmp_path):
 
 
 @pytest.mark.parametrize("size", [0, 31, 33])
-def test_a_key_file_of_the_wrong_size_is_one_line_naming_the_file(tmp_path, size):
+def test_a_key_file_of_the_wrong_size_is_refused_naming_the_file(tmp_path, size):
     k = tmp_path / "bad.key"
     k.write_bytes(os.urandom(size))
     with pytest.raises(SigningKeyError, match=f"{k}: {size} bytes"):
         load_key(k)
+
+
+def test_every_command_refuses_a_bad_key_file_in_one_line_with_exit_2(tmp_path):
+    k = tmp_path / "bad.key"
+    k.write_bytes(os.urandom(31))
     m = tmp_path / "m.toml"  # the paper's mission, with the key beside it
     text = (ROOT / "missions" / "square_triangle.toml").read_text()
     m.write_text(text.replace("[swarm]\n", '[swarm]\nsigning_key = "bad.key"\n', 1))
