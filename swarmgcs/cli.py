@@ -10,7 +10,9 @@ ground station never imports the simulator: they share nothing but the wire.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
+import signal
 import subprocess
 import sys
 
@@ -25,14 +27,38 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+FORWARDED_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+"""Signals ``swarmgcs sitl`` passes on to its simulator: a supervisor or a script that
+stops it by process id reaches the simulator, which prints its counters and exits."""
+
+
+def _die_with_parent() -> None:  # pragma: no cover - runs in the child
+    """In the child: SIGTERM when the wrapper dies, even by SIGKILL (Linux)."""
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+
+
 def _run_sitl(argv: list[str]) -> int:
-    """``swarmgcs sitl ARGS`` is ``python -m sitl ARGS`` in a child process."""
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", *argv])
+    """``swarmgcs sitl ARGS`` is ``python -m sitl ARGS`` in a child process; SIGINT, SIGTERM
+    and SIGHUP sent to this process go to the child, whose exit code is ours."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "sitl", *argv],
+        start_new_session=True,  # a terminal's Ctrl-C reaches it once, through us
+        preexec_fn=_die_with_parent,
+    )
+
+    def forward(signum: int, _frame: object) -> None:
+        with contextlib.suppress(ProcessLookupError):
+            proc.send_signal(signum)
+
+    previous = {sig: signal.signal(sig, forward) for sig in FORWARDED_SIGNALS}
     try:
         return proc.wait()
-    except KeyboardInterrupt:
-        proc.wait()
-        return 130
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def _load(module_name: str):

@@ -353,7 +353,9 @@ async def _streams_fallback_and_params() -> None:
     fleet = FakeFleet.make(1, supports_message_interval=False)
     ports = await fleet.serve_each()
     v = fleet.vehicles[0]
-    async with fleet, GroundStation(udpout_urls(ports), command_timeout=0.2) as gcs:
+    # a 3 s budget: the unknown parameter below is given up on after it, not after 20 s
+    gcs = GroundStation(udpout_urls(ports), command_timeout=0.2, command_budget=3.0)
+    async with fleet, gcs:
         tapped: list[bytes] = []
         gcs.add_tap(tapped.append)
         assert await gcs.wait_ready(count=1, timeout=5) == [1]

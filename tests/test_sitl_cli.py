@@ -461,3 +461,34 @@ def test_swarmgcs_sitl_forwards_to_python_m_sitl():
         timeout=20,
     )
     assert r.returncode == 2 and "sitl: error: --count must be at least 1" in r.stderr
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_swarmgcs_sitl_stopped_by_its_pid_stops_its_simulator(sig):
+    """A supervisor signals the wrapper's process id only (not its process group): the
+    simulator gets the signal, prints its exit line, and both are gone within seconds."""
+    base = free_base_port(2)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "swarmgcs", "sitl", "--count", "2", "--base-port", str(base)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            if "ready" in line:
+                break
+        proc.send_signal(sig)
+        out, _ = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode in (0, 130, -sig, 128 + sig), proc.returncode
+    assert "stopped at" in out, out
+    # nothing listens on its ports any more: both can be bound again
+    for i in range(2):
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(("127.0.0.1", base + i))
+        finally:
+            s.close()

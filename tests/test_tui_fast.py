@@ -6,8 +6,9 @@ table, with the bundled simulator in this process (tests/inprocess.py), joined t
 ground station in memory, on the virtual-time loop (tests/virtualtime.py): no simulator
 process, no network, no wall clock (write_mission only probes for a free port block, not
 used here). Textual reads the loop's clock too (virtualtime.textual_on), so every run
-flies the same flight to the bit. The originals stay in test_tui_sitl.py (marked slow):
-the same flights over real UDP at x4.
+flies the same flight to the bit. They replace the real-UDP originals of
+tests/test_tui_sitl.py (the same flights at x4), which the default suite no longer flies
+twice; that file keeps the TUI's flights over real UDP through the CLI.
 
 Times: the originals wait in wall seconds with the simulator at x4. Here the loop's clock
 is the simulator's own (x1), so every wall time of an original is written ``n * X4``

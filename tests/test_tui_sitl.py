@@ -1,16 +1,22 @@
-"""The operator TUI against missions flown on the bundled SITL (issue 7).
+"""The operator TUI against missions flown on the bundled SITL over real UDP (issue 7).
 
 Each test flies a short mission (4-5 vehicles, take off to 5 m, a formation at 10 m,
-land; x4 speed-up) under the TUI in headless mode, presses an operator key through
-Textual's pilot and asserts what the vehicles then do, read from the ground station's
-vehicle table (the vehicles' own reports), not from the TUI.
+land; x4 speed-up) under the TUI, as `swarmgcs fly --tui` in a child process (headless or
+in a real terminal) or as `swarmgcs tui` watching a simulator, presses operator keys and
+asserts what the vehicles then do, read from the ground station's vehicle table (the
+vehicles' own reports), not from the TUI.
+
+The flights that drive the TUI's commands one by one through Textual's pilot (pause,
+resume and skip; land, RTL and force-disarm of the selected; RTL all; quit; ctrl-c) are in
+tests/test_tui_fast.py: the same missions, keys and assertions, with the simulator in the
+test's process in virtual time, so they fly the same flight every run. Their real-UDP
+twins that were here flew the same flights again at x4 (77 s of the default suite) and
+were retired for it; the helpers below (write_mission, Flight, landed) serve both files.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import io
 import json
 import os
 import signal
@@ -18,7 +24,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import AsyncIterator, Callable
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +36,7 @@ from swarmgcs import mission as mission_mod
 from swarmgcs.clock import SimulatorClock
 from swarmgcs.flightlog import read_events
 from swarmgcs.link.gcs import GroundStation
-from swarmgcs.runner import Command, Request, Runner
+from swarmgcs.runner import Command, Runner
 from swarmgcs.tui.app import FlySession, SwarmApp
 from swarmgcs.tui.model import LiveSource
 from swarmgcs.tui.monitor import LinkCommands
@@ -154,22 +160,6 @@ def ground_station(m: mission_mod.Mission, urls: str) -> GroundStation:
     )
 
 
-@contextlib.asynccontextmanager
-async def flying(path: Path, tmp_path: Path, **session_kw) -> AsyncIterator[Flight]:
-    """The embedded SITL, a ground station and a FlySession; everything stopped on exit."""
-    m = mission_mod.load(path)
-    sitl = fly.EmbeddedSitl(m, SPEEDUP)
-    sitl.start(tmp_path / "sitl.log")
-    try:
-        async with ground_station(m, sitl.urls) as gcs:
-            ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
-            runner = Runner(m, gcs, ids, out=io.StringIO())
-            async with FlySession(runner, **session_kw) as session:
-                yield Flight(session, runner, gcs, ids)
-    finally:
-        sitl.stop()
-
-
 async def press(pilot, *keys: str) -> None:
     for k in keys:
         await pilot.press(k)
@@ -179,167 +169,6 @@ async def press(pilot, *keys: str) -> None:
 def landed(f: Flight, ids=None) -> bool:
     ids = ids or f.ids
     return not any(f.armed(ids)) and bool((f.enu(ids)[:, 2] < 0.3).all())
-
-
-# ------------------------------------------------------------------------ pause, resume, skip
-@pytest.mark.timeout(120)
-def test_pause_holds_resume_flies_on_skip_ends_the_stage(tmp_path):
-    path = write_mission(tmp_path, "pause", 4, [{"name": "square"},
-                                                {"name": "line", "shape": "line", **NEVER}],
-                         on_timeout="continue")
-
-    async def body():
-        async with flying(path, tmp_path) as f, f.app.run_test(size=SIZE) as pilot:
-            st = f.runner.status
-            await until(lambda: f.stage() == "square" and st.rms_error_m > 2.0, 30, "square")
-            await until(lambda: np.linalg.norm(f.gcs.table.velocities_enu, axis=1).max() > 1.0,
-                        5, "vehicles moving to the square")
-            await press(pilot, "p")
-            await until(lambda: st.paused, 2, "runner paused")
-            await asyncio.sleep(1.5)  # 6 s simulated: the vehicles brake to a hold
-            p0, rms0 = f.enu(), st.rms_error_m
-            await asyncio.sleep(0.75)  # 3 s simulated of holding
-            drift = np.linalg.norm(f.enu() - p0, axis=1).max()
-            assert drift < 0.3, drift
-            assert np.linalg.norm(f.gcs.table.velocities_enu, axis=1).max() < 0.3
-            assert f.stage() == "square" and st.rms_error_m > 1.0  # held short of the square
-            assert abs(st.rms_error_m - rms0) < 0.3
-            await pilot.pause(0.3)
-            assert "PAUSED" in str(f.app.query_one("StatusBar").render())
-            await press(pilot, "r")
-            await until(lambda: not st.paused, 2, "runner resumed")
-            await until(lambda: f.stage() == "line", 30, "square reached after resuming")
-            assert f.runner.results[1].completed and f.runner.results[1].final_rms_m < 0.5
-            await asyncio.sleep(0.5)
-            await press(pilot, "n")
-            assert f.stage() == "line"  # the dialog asks first
-            await press(pilot, "y")
-            await until(lambda: f.stage() == "land", 2, "skip to the land stage")
-            await until(lambda: f.session.task.done(), 40, "mission over")
-        s = f.session.summary
-        assert s["result"] == "ok" or s["stages"][2]["note"] == "skipped by the operator", s
-        assert [x["name"] for x in s["stages"]] == ["takeoff", "square", "line", "land"]
-        assert s["stages"][2]["note"] == "skipped by the operator"
-        assert s["stages"][3]["completed"] and s["landed"] == 4
-
-    run(body(), 110)
-
-
-# ------------------------------------------------------------------------ selected vehicles
-@pytest.mark.timeout(150)
-def test_land_rtl_and_force_disarm_selected_then_land_all(tmp_path):
-    path = write_mission(tmp_path, "selected", 5, [{"name": "square", **NEVER}])
-
-    async def body():
-        async with flying(path, tmp_path) as f, f.app.run_test(size=SIZE) as pilot:
-            await until(lambda: f.stage() == "square", 30, "square")
-            await asyncio.sleep(1.0)
-            start = {s: f.runner.status.starts[i].copy() for i, s in enumerate(f.ids)}
-            rest = [4, 5]
-            # land vehicle 1 (cursor on the first row, sorted by id)
-            await press(pilot, "space", "L", "y")
-            await until(lambda: f.modes([1]) == ["LAND"], 3, "vehicle 1 in LAND")
-            # RTL vehicle 2
-            await press(pilot, "escape", "down", "space", "H", "y")
-            await until(lambda: f.modes([2]) == ["RTL"], 3, "vehicle 2 in RTL")
-            # vehicle 3 is in the air: plain disarm is not offered as such, forcing is
-            await press(pilot, "escape", "down", "space", "D")
-            await pilot.pause(0.2)
-            assert f.armed([3]) == [True] and f.enu([3])[0, 2] > 7.0
-            await press(pilot, "f")
-            await until(lambda: f.armed([3]) == [False], 3, "vehicle 3 disarmed (forced)")
-            await until(lambda: f.enu([3])[0, 2] < 0.5, 3, "vehicle 3 fell to the ground")
-            await until(lambda: landed(f, [1]), 30, "vehicle 1 landed and disarmed")
-            # the others fly on in the formation, in GUIDED
-            assert f.modes(rest) == ["GUIDED", "GUIDED"] and all(f.armed(rest))
-            assert (f.enu(rest)[:, 2] > 7.0).all()
-            assert f.stage() == "square"
-            # land all
-            await press(pilot, "l", "y")
-            await until(lambda: f.modes(rest) == ["LAND", "LAND"], 5, "the others in LAND")
-            await until(lambda: f.session.task.done(), 60, "mission over")
-            assert landed(f, [1, *rest])
-            assert landed(f, [2])
-            home2 = np.hypot(*(f.enu([2])[0, :2] - start[2][:2]))
-            assert home2 < 2.0, f"vehicle 2 landed {home2:.1f} m from its launch point"
-        s = f.session.summary
-        assert s["result"] == "operator: land all" and s["landed"] == 5
-
-    run(body(), 140)
-
-
-# ------------------------------------------------------------------------ RTL all, land all
-@pytest.mark.timeout(120)
-def test_rtl_all_brings_every_vehicle_home(tmp_path):
-    path = write_mission(tmp_path, "rtl", 4, [{"name": "square", **NEVER}])
-
-    async def body():
-        async with flying(path, tmp_path) as f, f.app.run_test(size=SIZE) as pilot:
-            await until(lambda: f.stage() == "square", 30, "square")
-            start = f.runner.status.starts.copy()
-            await until(lambda: np.linalg.norm(f.enu()[:, :2] - start[:, :2], axis=1).min() > 2,
-                        10, "every vehicle 2 m away from its launch point")
-            await press(pilot, "h")
-            await pilot.pause(0.3)
-            assert f.modes() == ["GUIDED"] * 4  # nothing before the confirmation
-            await press(pilot, "y")
-            await until(lambda: f.modes() == ["RTL"] * 4, 5, "every vehicle in RTL")
-            await until(lambda: f.session.task.done(), 80, "mission over")
-            assert landed(f)
-            away = np.linalg.norm(f.enu()[:, :2] - start[:, :2], axis=1)
-            assert away.max() < 2.0, away
-        assert f.session.summary["result"] == "operator: RTL all"
-
-    run(body(), 110)
-
-
-@pytest.mark.timeout(120)
-def test_quit_asks_then_lands_everyone_and_closes(tmp_path):
-    path = write_mission(tmp_path, "quit", 4, [{"name": "square", **NEVER}])
-
-    async def body():
-        async with flying(path, tmp_path) as f, f.app.run_test(size=SIZE) as pilot:
-            await until(lambda: f.stage() == "square", 30, "square")
-            await asyncio.sleep(0.5)
-            await press(pilot, "q")
-            await pilot.pause(0.3)
-            assert f.app.is_running and f.modes() == ["GUIDED"] * 4  # a question, not a quit
-            await press(pilot, "l")
-            await until(lambda: f.modes() == ["LAND"] * 4, 5, "every vehicle in LAND")
-            assert f.app.is_running  # stays until they are down
-            await until(lambda: f.session.task.done(), 40, "mission over")
-            await until(lambda: not f.app.is_running, 5, "the TUI closes by itself")
-            assert landed(f)
-        assert f.app.quit_early and f.session.summary["result"] == "operator: land all"
-
-    run(body(), 110)
-
-
-@pytest.mark.timeout(120)
-def test_ctrl_c_interrupts_as_the_cli_does(tmp_path):
-    path = write_mission(tmp_path, "interrupt", 4, [{"name": "square", **NEVER}])
-    calls = []
-
-    async def body():
-        holder: dict = {}
-
-        def on_interrupt():  # what fly.py passes: its SIGINT handler
-            calls.append(time.monotonic())
-            holder["runner"].request(Request(Command.INTERRUPT))
-
-        async with flying(path, tmp_path, on_interrupt=on_interrupt) as f:
-            holder["runner"] = f.runner
-            async with f.app.run_test(size=SIZE) as pilot:
-                await until(lambda: f.stage() == "square", 30, "square")
-                await press(pilot, "ctrl+c")
-                await until(lambda: f.modes() == ["LAND"] * 4, 5, "every vehicle in LAND")
-                await until(lambda: f.session.task.done(), 40, "mission over")
-                assert landed(f)
-        assert len(calls) == 1
-        assert f.session.summary["result"] == "interrupted by the operator"
-        assert f.app.quit_early
-
-    run(body(), 110)
 
 
 # ------------------------------------------------------------------------ the CLI, headless
