@@ -411,14 +411,18 @@ def formation_velocity(
     *,
     members: np.ndarray | None = None,
     graph: Graph | None = None,
+    push: np.ndarray | None = None,
 ) -> np.ndarray:
     """(N, 3) m/s ENU velocity command u of every agent (eq. 18, with the common limit).
 
     p: (N, 3) m ENU positions; v: (N, 3) m/s ENU velocities; goals: (N, 3) m ENU
     assigned absolute goals (rows of non-members are ignored and may be NaN);
-    members: (N,) bool, vehicles with a goal (default all).
+    members: (N,) bool, vehicles with a goal (default all); push: (N, 3) m/s more
+    repulsion added before the common limit (lost vehicles' keep-outs, swarmgcs.obstacles).
     """
     u = raw_velocity(p, v, goals, params, members=members, graph=graph)
+    if push is not None:
+        u = u + push
     return saturate_common(u, params.v_max)
 
 

@@ -231,6 +231,14 @@ class Safety:
     """m: GPS error allowed on top of the motion."""
     gps_rejoin_s: float = field(default=3.0, metadata={"positive": True})
     """s: plausible reports (and a 3D fix) for this long, and a held vehicle rejoins."""
+    lost_keepout_cap_m: float = field(default=10.0, metadata={"min": 0.0})
+    """m: a lost vehicle's keep-out grows by its last speed times the time since it was
+    heard, up to this much (the column below it is kept clear too: it may be landing)."""
+    lost_keepout_margin_m: float = field(default=2.0, metadata={"min": 0.0})
+    """m: added to every lost vehicle's keep-out radius (its size, the GPS error)."""
+    lost_keepout_s: float = field(default=120.0, metadata={"min": 0.0})
+    """s: how long after it was last heard a lost vehicle is kept clear of (0: never); by
+    then a failsafe has landed it."""
     gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
     """What a vehicle does if the ground station falls silent in flight: before arming,
     each family's GCS failsafe is set (ArduPilot FS_GCS_ENABLE 5 or 1, PX4 NAV_DLL_ACT 3

@@ -29,7 +29,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from swarmgcs import assignment, control, formations
+from swarmgcs import assignment, control, formations, obstacles
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
@@ -42,6 +42,8 @@ from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
 PREDICT_MAX_S = 1.0
 """s: the longest a neighbour's last report is advanced by its velocity for the law."""
+AIRBORNE_Z_M = 1.0
+"""m above the origin: a vehicle higher is in the air (separation, keep-outs)."""
 HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
 TAKEOFF_BAND_M = 0.5
@@ -174,6 +176,9 @@ class Runner:
         self._texts_seen = 0
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
+        self.lost_log: dict[int, dict[str, Any]] = {}
+        """Vehicle id -> when (mission s) and where (lat, lon, alt m AMSL, ENU) it was last
+        heard before it was first found lost, and whether it was heard again."""
         self._rejected: dict[int, str] = {}
         """Vehicle id -> why its frames began to be dropped by the signing check, not yet
         told (from the link's SIGNING_REJECTED events, including those before the mission)."""
@@ -242,6 +247,59 @@ class Runner:
         if self.landed_ids:
             out &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids))
         return out
+
+    def keep_outs(self) -> obstacles.KeepOut:
+        """The keep-outs of the lost vehicles that were in the air: each last known
+        position and the column below it, grown by its last speed for the time since it
+        was heard (``[safety] lost_keepout_*``), until ``lost_keepout_s`` has passed."""
+        s = self.mission.safety
+        lost = self.lost_mask()
+        t = self.gcs.table
+        age = self.gcs.now() - t.last_position[self.rows]
+        p = self.positions()
+        with np.errstate(invalid="ignore"):
+            keep = lost & np.isfinite(p).all(axis=1) & (p[:, 2] > AIRBORNE_Z_M)
+            if s.lost_keepout_s > 0:
+                keep &= age <= s.lost_keepout_s
+        return obstacles.keep_out(
+            p[keep],
+            self.velocities()[keep],
+            age[keep],
+            cap_m=s.lost_keepout_cap_m,
+            margin_m=s.lost_keepout_margin_m,
+        )
+
+    def _note_lost(self) -> None:
+        """Remember when and where each vehicle was last heard the first time it is lost,
+        and say when a lost one is heard again."""
+        lost = self.lost_mask()
+        t = self.gcs.table
+        for k in np.flatnonzero(lost).tolist():
+            sysid = self.sysids[k]
+            if sysid in self.lost_log and not self.lost_log[sysid]["heard_again"]:
+                continue
+            r = self.rows[k]
+            enu = self.positions()[k]
+            self.lost_log[sysid] = {
+                "last_heard_s": round(float(t.last_heard[r]) - self._t0, 2),
+                "lat": float(t.lat[r]),
+                "lon": float(t.lon[r]),
+                "alt_m": round(float(t.alt_msl[r]), 2),
+                "enu_m": [round(float(x), 2) for x in enu],
+                "heard_again": False,
+            }
+            self.emit(
+                "lost",
+                f"vehicle {sysid} lost: last heard at {self.lost_log[sysid]['last_heard_s']:.1f} s"
+                f" at E {enu[0]:.1f} N {enu[1]:.1f} U {enu[2]:.1f} m; the others keep clear of"
+                " it and the column below it",
+                sysid=sysid,
+                **{k2: v for k2, v in self.lost_log[sysid].items() if k2 != "heard_again"},
+            )
+        for sysid, entry in self.lost_log.items():
+            if not entry["heard_again"] and not lost[self.sysids.index(sysid)]:
+                entry["heard_again"] = True
+                self.emit("regained", f"vehicle {sysid} heard again", sysid=sysid)
 
     def hold_all(self, mask: np.ndarray | None = None) -> None:
         ids = np.asarray(self.sysids)
@@ -328,6 +386,7 @@ class Runner:
             "period_s": self.law.T,
             "stages": [r.as_dict() for r in self.results],
             "dropped": {str(s): why for s, why in sorted(self.dropped.items())},
+            "lost": {str(s): entry for s, entry in sorted(self.lost_log.items())},
         }
 
     def _record_aborted_stage(self, why: str) -> None:
@@ -664,7 +723,9 @@ class Runner:
                 p_d, v_d = self._pause_hold, np.zeros_like(p)
             else:
                 q = self.law_positions()
-                u = control.formation_velocity(q, v, goals_of, law, members=members)
+                ko = self.keep_outs()
+                push = obstacles.keep_out_repulsion(q, ko, law.alpha, law.beta, law.r_s)
+                u = control.formation_velocity(q, v, goals_of, law, members=members, push=push)
                 p_d, v_d = control.setpoints(q, u, law.T)
             send = members & np.isfinite(p_d).all(axis=1)
             if send.any():
@@ -748,7 +809,7 @@ class Runner:
         rows = np.flatnonzero(active)
         if rows.size == 0:
             raise MissionAbort("no vehicle left to fly", self.mission.safety.end)
-        goals = formations.goals(spec, int(rows.size), safety_radius_m=self.law.r_s)
+        goals = self._goals_clear_of_lost(spec, int(rows.size))
         a = assignment.assign(p[rows], goals, cost=self.mission.control.cost)
         have = a.assigned
         goals_of[rows[have]] = goals[a.goal_of_vehicle[have]]
@@ -772,6 +833,32 @@ class Runner:
                 "repulsion must open them",
             )
         return members, goals_of, starts
+
+    def _goals_clear_of_lost(self, spec: formations.FormationSpec, m: int) -> np.ndarray:
+        """``m`` goals of the formation, none inside a lost vehicle's keep-out: the
+        formation is laid out for a few more places and those too close are left empty
+        (the shape keeps its spacing; a hole stays where the lost vehicle may be). Goals
+        ``r_s`` clear of the keep-out if a layout allows, else just outside it (a filled
+        shape round the lost vehicle has no place r_s clear)."""
+        ko = self.keep_outs()
+        goals = formations.goals(spec, m, safety_radius_m=self.law.r_s)
+        if ko.k == 0:
+            return goals
+        for clearance in (self.law.r_s, 0.0):
+            for extra in range(0, 4 * ko.k + 1):
+                try:
+                    more = formations.goals(spec, m + extra, safety_radius_m=self.law.r_s)
+                except formations.FormationError:
+                    continue
+                clear = obstacles.outside(more, ko, clearance)
+                if clear.sum() >= m:
+                    return more[clear]
+        self.emit(
+            "warning",
+            f"every layout of '{spec.shape}' has a goal inside a lost vehicle's keep-out; "
+            "the keep-out push still acts in flight",
+        )
+        return goals
 
     async def _land(self, stage: LandStage) -> StageResult:
         res = StageResult(stage.name, stage.kind)
@@ -821,7 +908,7 @@ class Runner:
         end the mission (except while it is already coming down)."""
         # degraded vehicles are held where they were last believed: still obstacles
         live = (self.in_mission() | self.degraded_mask()) & np.isfinite(p).all(axis=1)
-        airborne = live & (p[:, 2] > 1.0)
+        airborne = live & (p[:, 2] > AIRBORNE_Z_M)
         sep = control.min_separation(p[airborne]) if airborne.sum() >= 2 else math.inf
         if math.isfinite(sep):
             self.min_separation_m = min(self.min_separation_m, sep)
@@ -876,6 +963,7 @@ class Runner:
             self.emit("statustext", f"{noun} {compact_ids(ids)}: {text}", sysids=ids)
 
     def _progress(self) -> None:
+        self._note_lost()
         wall = self.clock.wall()
         if wall - self._last_progress < 1.0:
             return

@@ -44,6 +44,8 @@ class MemoryLink(Link):
         self.parsers = [_parser() for _ in range(fleet.n)]
         self.gcs: MemoryConnection | None = None
         self._flush_pending = False
+        self.silenced: set[int] = set()
+        """Rows whose link is down both ways (a radio out of range): nothing in, nothing out."""
 
     def filenos(self) -> list[int]:
         return []
@@ -54,6 +56,8 @@ class MemoryLink(Link):
     def receive(self, data: bytes, i: int) -> None:
         """Frames the ground station wrote to vehicle ``i`` (handled at once, as the real
         server handles a datagram when it arrives); the replies go out right after."""
+        if i in self.silenced:
+            return
         self.stats.datagrams_in += 1
         self.stats.bytes_in += len(data)
         msgs, bad = parse_datagram(self.parsers[i], data)
@@ -70,7 +74,7 @@ class MemoryLink(Link):
         fleet, gcs = self.fleet, self.gcs
         for i in fleet.dirty:
             box = fleet.outbox[i].frames
-            if gcs is not None:
+            if gcs is not None and i not in self.silenced:
                 data = b"".join(box)
                 self.stats.datagrams_out += 1
                 self.stats.bytes_out += len(data)

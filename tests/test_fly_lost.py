@@ -1,0 +1,90 @@
+"""A vehicle lost in flight is kept clear of (issue 13), by the simulator's truth.
+
+The paper's mission in memory and virtual time (tests/inprocess.py): 12 s into the square
+(every vehicle at its place) vehicle 5's radio goes silent both ways. It hovers at its last
+setpoint until its GCS failsafe lands it where it is. The ground station finds it lost
+after 5 s, re-assigns the other 19 to the triangle, and keeps clear of its keep-out (its
+last known position and the column below it, swarmgcs/obstacles.py).
+
+Measured with the keep-out off (the law's point repulsion at its last position only): the
+others passed 1.75 m from where vehicle 5 really was, against the plan's 3 m; with it,
+4.10 m (`python3 /tmp/lostexp.py 4 off 12` / `... on 12`, this test's scenario, session 4).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from inprocess import InProcessSitl, flying
+from virtualtime import run_virtual
+
+from swarmgcs import mission as mission_mod
+from swarmgcs.link.gcs import GroundStation
+from swarmgcs.runner import Runner
+
+ROOT = Path(__file__).resolve().parents[1]
+LOST_ROW = 4  # vehicle 5
+SILENT_AFTER_S = 12.0  # s into the square
+
+
+async def fly_losing_one():
+    m = mission_mod.load(ROOT / "missions" / "square_triangle.toml")
+    sim = InProcessSitl.for_mission(m)
+    rates = {"GLOBAL_POSITION_INT": 2.0 / m.law.T, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0,
+             "EXTENDED_SYS_STATE": 2.0}  # fmt: skip
+    truth: dict[str, object] = {"min_m": math.inf, "silent_at": None, "where": None}
+    async with GroundStation(origin=m.sitl.home, stream_rates=rates) as gcs, flying(sim, gcs):
+        ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
+        runner = Runner(m, gcs, ids, out=io.StringIO())
+
+        async def watch() -> None:
+            square_at = None
+            while True:
+                await asyncio.sleep(0.05)
+                p = sim.world.position_enu
+                if runner.status.stage == "square" and square_at is None:
+                    square_at = sim.world.time_s
+                due = square_at is not None and sim.world.time_s - square_at >= SILENT_AFTER_S
+                if due and truth["silent_at"] is None:
+                    sim.link.silenced.add(LOST_ROW)
+                    truth["silent_at"] = sim.world.time_s
+                    truth["where"] = p[LOST_ROW].copy()
+                if truth["silent_at"] is not None and p[LOST_ROW, 2] > 0.3:
+                    others = np.flatnonzero(p[:, 2] > 1.0)
+                    others = others[others != LOST_ROW]
+                    if others.size:
+                        d = float(np.linalg.norm(p[others] - p[LOST_ROW], axis=1).min())
+                        truth["min_m"] = min(truth["min_m"], d)
+
+        watcher = asyncio.ensure_future(watch())
+        try:
+            summary = await runner.run()
+        finally:
+            watcher.cancel()
+        return summary, runner.out.getvalue(), truth, sim
+
+
+@pytest.mark.slow  # the paper's whole mission in virtual time: about 15 s of CPU
+@pytest.mark.timeout(300)
+def test_the_others_keep_clear_of_a_vehicle_lost_in_the_square():
+    summary, said, truth, sim = run_virtual(fly_losing_one(), timeout=600.0)
+    assert truth["silent_at"] is not None
+    assert truth["min_m"] >= 3.0, (truth, said[-3000:])  # 1.75 m without the keep-out
+    stages = {s["name"]: s for s in summary["stages"]}
+    assert stages["triangle"]["completed"], said[-3000:]
+    assert stages["triangle"]["final_rms_m"] < 0.5
+    assert summary["landed"] == 19 and summary["result"] == "1 vehicles not landed"
+    lost = summary["lost"]
+    assert list(lost) == ["5"]
+    where = np.array(lost["5"]["enu_m"])
+    assert np.linalg.norm(where - truth["where"]) < 1.0  # where it really was when it fell silent
+    assert 17.0 - 1.0 < lost["5"]["last_heard_s"] < truth["silent_at"] + 0.5
+    assert "vehicle 5 lost: last heard at" in said
+    # its own failsafe landed it (the simulator's truth), under the place it was lost
+    assert sim.world.position_enu[LOST_ROW, 2] < 0.1
+    assert np.linalg.norm(sim.world.position_enu[LOST_ROW, :2] - truth["where"][:2]) < 1.0
