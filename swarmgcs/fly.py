@@ -2,8 +2,10 @@
 
 Exit codes: 0 every stage completed and every vehicle landed; 1 the mission
 ended early or incomplete (the vehicles were brought down); 2 the mission or the
-command line is wrong (nothing armed); 130 interrupted by the operator (the
-vehicles were held, then landed).
+command line is wrong (nothing armed); 3 every stage completed and every vehicle still
+heard landed, but some were lost on the way (the summary's ``lost`` says when and where
+each was last heard); 130 interrupted by the operator (the vehicles were held, then
+landed).
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.signatures import load_key
 from swarmgcs.link.urls import Scheme, parse_urls
-from swarmgcs.runner import Command, Request, Runner
+from swarmgcs.runner import COMPLETED_WITH_LOSSES, Command, Request, Runner
 
 PROG = "swarmgcs fly"
 SITL_START_TIMEOUT_S = 60.0
@@ -419,4 +421,14 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
     print(f"{PROG}: log in {log_dir}")
     if interrupted:
         return 130
-    return 0 if summary["result"] == "ok" else 1
+    return exit_code(summary)
+
+
+EXIT_LOSSES = 3
+
+
+def exit_code(summary: dict) -> int:
+    """0 a clean mission, 3 completed with losses, 1 anything else (see the module doc)."""
+    if summary["result"] == "ok":
+        return 0
+    return EXIT_LOSSES if summary["result"] == COMPLETED_WITH_LOSSES else 1

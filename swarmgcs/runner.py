@@ -42,6 +42,9 @@ from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
 PREDICT_MAX_S = 1.0
 """s: the longest a neighbour's last report is advanced by its velocity for the law."""
+COMPLETED_WITH_LOSSES = "completed with losses"
+"""The result of a mission whose every stage completed and whose every vehicle still heard
+landed, but some were lost on the way (``summary["lost"]`` says when and where)."""
 AIRBORNE_Z_M = 1.0
 """m above the origin: a vehicle higher is in the air (separation, keep-outs)."""
 HOLD_BEFORE_LAND_S = 1.0
@@ -372,7 +375,11 @@ class Runner:
         if result == "ok" and not all_done:
             result = "stages incomplete"
         if result == "ok" and landed < len(self.sysids):
-            result = f"{len(self.sysids) - landed} vehicles not landed"
+            lost = int(self.lost_mask().sum())
+            if lost and landed + lost >= len(self.sysids):
+                result = COMPLETED_WITH_LOSSES  # every vehicle still heard is down
+            else:
+                result = f"{len(self.sysids) - landed} vehicles not landed"
         return {
             "result": result,
             "mission": self.mission.name,

@@ -23,6 +23,7 @@ import pytest
 from inprocess import InProcessSitl, flying
 from virtualtime import run_virtual
 
+from swarmgcs import fly
 from swarmgcs import mission as mission_mod
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.runner import Runner
@@ -78,7 +79,8 @@ def test_the_others_keep_clear_of_a_vehicle_lost_in_the_square():
     stages = {s["name"]: s for s in summary["stages"]}
     assert stages["triangle"]["completed"], said[-3000:]
     assert stages["triangle"]["final_rms_m"] < 0.5
-    assert summary["landed"] == 19 and summary["result"] == "1 vehicles not landed"
+    assert summary["landed"] == 19 and summary["result"] == "completed with losses"
+    assert fly.exit_code(summary) == 3 and fly.exit_code({**summary, "result": "ok"}) == 0
     lost = summary["lost"]
     assert list(lost) == ["5"]
     where = np.array(lost["5"]["enu_m"])
