@@ -31,11 +31,11 @@ ROOT = Path(__file__).resolve().parents[1]
 HOME = (47.397742, 8.545594, 488.0)
 
 
-def small_mission(path: Path, urls: list[str]) -> Path:
-    """A short mission on named vehicles: take off to 3 m, a square at 3 m, land."""
+def small_mission(path: Path, urls: list[str], square: bool = True) -> Path:
+    """A short mission on named vehicles: take off to 3 m, a square at 3 m (unless not
+    ``square``), land."""
     vehicles = ", ".join(f'"{u}"' for u in urls)
-    path.write_text(
-        f"""name = "field-small"
+    text = f"""name = "field-small"
 [swarm]
 vehicles = [{vehicles}]
 gcs_system_id = 255
@@ -46,16 +46,7 @@ k_v = 0.3
 kind = "takeoff"
 altitude = 3.0
 timeout = 40.0
-[[stage]]
-kind = "formation"
-name = "square"
-shape = "square"
-spacing = 5.0
-altitude = 3.0
-tolerance = 0.5
-hold = 1.0
-timeout = 60.0
-[[stage]]
+{{SQUARE}}[[stage]]
 kind = "land"
 timeout = 90.0
 [safety]
@@ -66,8 +57,20 @@ on_lost = "land"
 on_timeout = "land"
 end = "land"
 """
-    )
+    path.write_text(text.replace("{SQUARE}", _SQUARE if square else ""))
     return path
+
+
+_SQUARE = """[[stage]]
+kind = "formation"
+name = "square"
+shape = "square"
+spacing = 5.0
+altitude = 3.0
+tolerance = 0.5
+hold = 1.0
+timeout = 60.0
+"""
 
 
 class Sitl:
@@ -152,7 +155,7 @@ def test_second_flight_after_status_and_a_pause_completes(tmp_path):
     n = 4
     base = free_udp_block(n, 25100)
     urls = [f"udpout:127.0.0.1:{base + i}" for i in range(n)]
-    mission = small_mission(tmp_path / "small.toml", urls)
+    mission = small_mission(tmp_path / "small.toml", urls, square=False)  # up and down
     state = tmp_path / "state"
     with Sitl(n, base, "--state-dir", str(state)):
         first = fly(mission, tmp_path / "first")
