@@ -217,3 +217,12 @@ def test_sort_order_puts_trouble_first_and_unknowns_last():
     object.__setattr__(snap2, "battery_pct", batt)
     order = sort_order(snap2, "batt")
     assert snap2.sysid[order[0]] == 5 and snap2.sysid[order[-1]] == 1
+
+
+def test_a_vehicle_whose_position_is_not_believed_shows_held_unless_worse():
+    pos = np.array([[0, 0, 10.0], [20, 0, 10.0], [40, 0, 10.0], [41, 0, 10.0]])
+    state, _ = classify(pos, pos, np.array([0, 0, 1, 0]), np.full(4, 90.0), np.zeros(4),
+                        tolerance_m=0.5, close_m=2.0, thresholds=TH,
+                        held=np.array([0, 1, 1, 0]))  # fmt: skip
+    assert [VState(s).label for s in state] == ["ok", "held", "LOST", "ok"]
+    assert VState.LOW_BATTERY < VState.HELD < VState.TOO_CLOSE < VState.LOST

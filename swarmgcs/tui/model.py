@@ -54,9 +54,12 @@ class VState(IntEnum):
     LAGGING = 1
     """Telemetry is stale, or it is much further from its goal than the swarm is."""
     LOW_BATTERY = 2
-    TOO_CLOSE = 3
+    HELD = 3
+    """Its reported position is not believed (a GPS glitch, no 3D fix): held in BRAKE,
+    out of the formation law, an obstacle to the others, until its reports agree again."""
+    TOO_CLOSE = 4
     """Its nearest airborne neighbour is nearer than ``Snapshot.close_m``."""
-    LOST = 4
+    LOST = 5
 
     @property
     def label(self) -> str:
@@ -67,6 +70,7 @@ _STATE_LABELS = {
     VState.OK: "ok",
     VState.LAGGING: "lag",
     VState.LOW_BATTERY: "batt",
+    VState.HELD: "held",
     VState.TOO_CLOSE: "close",
     VState.LOST: "LOST",
 }
@@ -207,8 +211,11 @@ def classify(
     tolerance_m: float,
     close_m: float,
     thresholds: Thresholds,
+    held: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Each vehicle's VState (the worst that applies) and its nearest airborne neighbour (m).
+    ``held``: (N,) bool, positions the ground station does not believe (the table's
+    ``degraded``).
 
     Vectorised: one KD-tree query over the airborne vehicles (1000 vehicles: about 1 ms).
     """
@@ -237,6 +244,8 @@ def classify(
         low = battery_pct < th.low_battery_pct
     state[lag | stale] = VState.LAGGING
     state[low] = VState.LOW_BATTERY
+    if held is not None:
+        state[np.asarray(held, dtype=bool)] = VState.HELD
     state[nearest < close_m] = VState.TOO_CLOSE
     state[lost] = VState.LOST
     return state, nearest
@@ -509,6 +518,7 @@ class LiveSource:
         state, nearest = classify(
             position, goal, lost, battery, heard,
             tolerance_m=tolerance, close_m=close_m, thresholds=self.thresholds,
+            held=np.asarray(table.degraded[rows], dtype=bool),
         )
         t = self.now()
         if st is not None:

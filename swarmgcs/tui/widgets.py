@@ -48,6 +48,7 @@ STATE_COLOUR = {
     VState.OK: "green3",
     VState.LAGGING: "yellow",
     VState.LOW_BATTERY: "magenta",
+    VState.HELD: "dark_orange",
     VState.TOO_CLOSE: "bright_red",
     VState.LOST: "red",
 }
@@ -56,6 +57,7 @@ STATE_GLYPH = {
     VState.OK: "●",
     VState.LAGGING: "●",
     VState.LOW_BATTERY: "●",
+    VState.HELD: "◌",
     VState.TOO_CLOSE: "◉",
     VState.LOST: "✕",
 }
