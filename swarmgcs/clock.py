@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+from collections import deque
 from collections.abc import Awaitable, Callable, Iterable
 from typing import Any
 
@@ -137,12 +138,59 @@ class SimulatorClock(MissionClock):
             self._last = t
         return self._last
 
+    @property
+    def simulated(self) -> float | None:
+        """s: the newest simulated time heard (None before the first)."""
+        return self._sim
+
     def behind(self) -> float:
         """s (mission) the simulator's time has lagged the speed-up since it was last heard:
         0 while it keeps up."""
         if self._sim is None:
             return 0.0
         return max(0.0, (self.wall() - self._sim_wall) * self.speedup - self.lead_s)
+
+
+class RealTimeMeter:
+    """The simulator's real-time factor (simulated seconds per wall second) over a sliding
+    window, from the simulated times a :class:`SimulatorClock` has heard (the vehicles'
+    time_boot_ms): telemetry comes every 50 ms or so, so a window of 10 s measures the
+    factor to about 0.5 %. Call :meth:`sample` about once a second."""
+
+    def __init__(self, clock: SimulatorClock, window_s: float = 10.0) -> None:
+        self.clock = clock
+        self.window_s = window_s
+        self._samples: deque[tuple[float, float]] = deque()
+        self.factors: list[float] = []
+        """Every factor measured, one per sample once a window is full."""
+
+    def sample(self) -> float | None:
+        """Record (wall, simulated) now; the factor over the last window, once there is one."""
+        sim = self.clock.simulated
+        if sim is None:
+            return None
+        wall = self.clock.wall()
+        q = self._samples
+        q.append((wall, sim))
+        while len(q) > 2 and wall - q[1][0] >= self.window_s:
+            q.popleft()
+        w0, s0 = q[0]
+        if wall - w0 < 0.9 * self.window_s:
+            return None
+        factor = (sim - s0) / (wall - w0)
+        self.factors.append(factor)
+        return factor
+
+    def summary(self) -> dict[str, float] | None:
+        """{"min", "median", "asked"} of the factors measured (None: none yet)."""
+        if not self.factors:
+            return None
+        f = sorted(self.factors)
+        return {
+            "min": round(f[0], 3),
+            "median": round(f[len(f) // 2], 3),
+            "asked": self.clock.speedup,
+        }
 
 
 class Pacer:

@@ -159,6 +159,25 @@ def summary_table(summary: dict) -> str:
             f"{_fmt(s.get('settle_s')):>9} {_fmt(s.get('final_rms_m')):>12} "
             f"{_fmt(s.get('max_overshoot_m')):>12}"
         )
+    tick = summary.get("tick")
+    if tick:
+        lines.append(
+            f"tick: p50 {tick['p50_ms']:.1f} ms  p99 {tick['p99_ms']:.1f} ms  max "
+            f"{tick['max_ms']:.1f} ms  missed {tick['missed']}"
+        )
+    rtf = summary.get("sitl_realtime_factor")
+    if rtf:
+        lines.append(
+            f"simulator real-time factor: min x{rtf['min']:.2f}  median x{rtf['median']:.2f}"
+            f"  (x{rtf['asked']:g} asked)"
+        )
+    lost = summary.get("lost") or {}
+    for sysid, e in lost.items():
+        again = "heard again" if e.get("heard_again") else "not heard again"
+        lines.append(
+            f"lost: vehicle {sysid} last heard at {e['last_heard_s']:.1f} s at "
+            f"{e['lat']:.7f}, {e['lon']:.7f}, {e['alt_m']:.1f} m AMSL ({again})"
+        )
     return "\n".join(lines)
 
 

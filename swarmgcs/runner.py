@@ -23,6 +23,7 @@ import asyncio
 import enum
 import math
 import sys
+import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TextIO
@@ -30,6 +31,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from swarmgcs import assignment, control, formations, obstacles
+from swarmgcs.clock import Pacer, RealTimeMeter, SimulatorClock
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
@@ -179,6 +181,12 @@ class Runner:
         self._texts_seen = 0
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
+        self.tick_ms: list[float] = []
+        """Wall ms each tick of the law took (its compute: read, law, setpoints, log)."""
+        sim = isinstance(self.clock, SimulatorClock)
+        self.realtime = RealTimeMeter(self.clock) if sim else None  # type: ignore[arg-type]
+        """The simulator's real-time factor, when mission time follows a simulator."""
+        self._slow_sim = False
         self.lost_log: dict[int, dict[str, Any]] = {}
         """Vehicle id -> when (mission s) and where (lat, lon, alt m AMSL, ENU) it was last
         heard before it was first found lost, and whether it was heard again."""
@@ -390,6 +398,8 @@ class Runner:
             else round(self.min_separation_m, 3),
             "ticks": self.status.ticks,
             "overruns": self.status.overruns,
+            "tick": self.tick_summary(),
+            "sitl_realtime_factor": None if self.realtime is None else self.realtime.summary(),
             "period_s": self.law.T,
             "stages": [r.as_dict() for r in self.results],
             "dropped": {str(s): why for s, why in sorted(self.dropped.items())},
@@ -498,6 +508,7 @@ class Runner:
         climb_start = self.now()  # settle counts the climb, not the command exchange
         pacer = self.clock.pacer(self.law.T)
         while True:
+            started = time.perf_counter()
             await self._handle_requests()
             z = self.positions()[:, 2]
             up = (np.abs(z - stage.altitude) < TAKEOFF_BAND_M) | ~self.in_mission()
@@ -509,7 +520,7 @@ class Runner:
                 res.note = f"timed out: {int((~up).sum())} vehicles not at {stage.altitude:g} m"
                 break
             self._progress()
-            self.status.overruns += await pacer.wait()
+            await self._next_tick(pacer, started)
         res.settle_s = round(self.now() - climb_start, 2)
         res.duration_s = self.now() - start
         self.hold_all()
@@ -706,6 +717,7 @@ class Runner:
         ids = np.asarray(self.sysids)
         pacer = self.clock.pacer(law.T)
         while True:
+            started = time.perf_counter()
             if await self._handle_requests() == "skip":
                 res.note = "skipped by the operator"
                 res.skipped = True
@@ -755,7 +767,7 @@ class Runner:
                 res.note = f"timed out after {stage.timeout:g} s at RMS error {rms:.2f} m"
                 break
             self._progress()
-            self.status.overruns += await pacer.wait()
+            await self._next_tick(pacer, started)
         res.final_rms_m = round(rms, 3)
         res.max_overshoot_m = round(overshoot, 3)
         res.duration_s = self.now() - start
@@ -969,6 +981,44 @@ class Runner:
             noun = "vehicle" if len(set(ids)) == 1 else "vehicles"
             self.emit("statustext", f"{noun} {compact_ids(ids)}: {text}", sysids=ids)
 
+    async def _next_tick(self, pacer: Pacer, started: float) -> None:
+        """Record this tick's compute time (wall ms since ``started``), then wait for the
+        next deadline (missed ones counted as overruns)."""
+        self.tick_ms.append((time.perf_counter() - started) * 1e3)
+        self.status.overruns += await pacer.wait()
+
+    def tick_summary(self) -> dict[str, float | int]:
+        """{"p50_ms", "p99_ms", "max_ms", "missed"}: the law's compute time per tick and the
+        deadlines missed."""
+        t = np.asarray(self.tick_ms) if self.tick_ms else np.zeros(1)
+        return {
+            "p50_ms": round(float(np.percentile(t, 50)), 2),
+            "p99_ms": round(float(np.percentile(t, 99)), 2),
+            "max_ms": round(float(t.max()), 2),
+            "missed": int(self.status.overruns),
+        }
+
+    def _watch_realtime(self) -> None:
+        """Once a second: the simulator's real-time factor; a warning when it falls under
+        98 % of the speed-up asked (mission time follows it, so the flight is the same, only
+        longer), and again each time it falls after it has recovered."""
+        if self.realtime is None:
+            return
+        factor = self.realtime.sample()
+        if factor is None:
+            return
+        asked = self.clock.speedup
+        if factor < 0.98 * asked and not self._slow_sim:
+            self._slow_sim = True
+            self.emit(
+                "warning",
+                f"the simulator runs at x{factor:.2f} of the x{asked:g} asked (real-time factor "
+                "over 10 s): mission time follows it, so the flight takes longer, not differently",
+                realtime_factor=round(factor, 3),
+            )
+        elif factor >= 0.99 * asked:
+            self._slow_sim = False
+
     def _progress(self) -> None:
         self._note_lost()
         wall = self.clock.wall()
@@ -976,14 +1026,18 @@ class Runner:
             return
         self._last_progress = wall
         self.relay_statustext()
+        self._watch_realtime()
         s = self.status
         held = int(self.degraded_mask().sum())
+        recent = self.tick_ms[-100:]
+        p99 = float(np.percentile(recent, 99)) if recent else math.nan
         print(
             f"[{s.elapsed_s:7.1f} s] {s.stage:<10} RMS {_figure(s.rms_error_m)} m  max "
             f"{_figure(s.max_error_m)} m  min sep {_figure(s.min_separation_m)} m  vehicles "
             f"{s.vehicles - s.lost}/{s.vehicles}"
             + (f"  held {held}" if held else "")
-            + ("  PAUSED" if s.paused else ""),
+            + ("  PAUSED" if s.paused else "")
+            + (f"  tick p99 {p99:.1f} ms" if math.isfinite(p99) else ""),
             file=self.out,
             flush=True,
         )

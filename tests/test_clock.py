@@ -129,3 +129,23 @@ def test_the_runner_relays_each_vehicle_warning_once_grouped_by_text():
     assert texts == ["vehicles 1-2: GCS Failsafe Cleared", "vehicle 2: EKF variance"]
     assert said_text.count("GCS Failsafe Cleared") == 1
     assert "Arming motors" not in said_text and "Crash" not in said_text
+
+
+def test_the_real_time_factor_is_simulated_over_wall_seconds_in_a_sliding_window():
+    from swarmgcs.clock import RealTimeMeter, SimulatorClock
+
+    wall = [0.0]
+    clock = SimulatorClock(4.0, wall=lambda: wall[0])
+    meter = RealTimeMeter(clock, window_s=10.0)
+    assert meter.sample() is None  # nothing heard yet
+    factors = []
+    for k in range(31):  # 30 s of wall time: x4 for 15 s, then the simulator slows to x3
+        wall[0] = float(k)
+        clock.observe(4.0 * k if k <= 15 else 60.0 + 3.0 * (k - 15))
+        factors.append(meter.sample())
+    assert factors[:9] == [None] * 9  # the first window fills
+    assert factors[9] == pytest.approx(4.0) and factors[15] == pytest.approx(4.0)
+    assert factors[-1] == pytest.approx(3.0)
+    s = meter.summary()
+    assert s["min"] == pytest.approx(3.0) and s["median"] == pytest.approx(4.0, abs=0.5)
+    assert s["asked"] == 4.0

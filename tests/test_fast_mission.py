@@ -45,6 +45,8 @@ def test_the_papers_mission_flies_in_virtual_time(paper_mission):
     assert summary["result"] == "ok", said[-3000:]
     assert_papers_mission_passed(summary)
     assert summary["overruns"] == 0  # virtual time: every tick on its deadline
+    assert summary["tick"]["missed"] == 0 and summary["tick"]["p99_ms"] > 0
+    assert summary["sitl_realtime_factor"] is None  # the wall clock's mission time
 
 
 def test_the_simulators_truth_agrees(paper_mission):

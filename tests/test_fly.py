@@ -51,6 +51,11 @@ def test_the_papers_scenario_flies_and_lands(paper_flight):
     summary = json.loads((flight / "summary.json").read_text())
     assert_papers_mission_passed(summary)
     assert "link budget" in out.stdout
+    tick = summary["tick"]  # the law's compute time per tick (wall ms), and missed deadlines
+    assert 0 < tick["p50_ms"] <= tick["p99_ms"] <= tick["max_ms"] and tick["missed"] >= 0
+    rtf = summary["sitl_realtime_factor"]  # simulated s per wall s, over 10 s windows
+    assert rtf["asked"] == float(SPEEDUP) and 0 < rtf["min"] <= rtf["median"] <= 1.02 * rtf["asked"]
+    assert "tick p99" in out.stdout and "tick: p50" in out.stdout
 
 
 @pytest.mark.slow
