@@ -2,9 +2,11 @@
 
 Parses the options, places the vehicles, loads their saved parameters and signing
 keys (``--state-dir``) and the ``--signing-key``, builds the world, the fleet and the
-link, prints one line per vehicle, then serves until SIGINT or SIGTERM and exits 0.
-Bad options (and a corrupt state file or a bad key file) give one line on stderr and
-exit 2; a runtime failure (a port already taken) one line and exit 1; never a traceback.
+link, prints one line per vehicle, then serves until SIGINT or SIGTERM and exits 0;
+with ``--faults FILE`` the schedule's faults start and end on the way, one line each.
+Bad options (and a corrupt state file, a bad key file or a bad fault schedule) give one
+line on stderr and exit 2; a runtime failure (a port already taken) one line and exit 1;
+never a traceback.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from sitl import faults as faults_mod
 from sitl import impair
 from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
@@ -156,6 +159,16 @@ off). A vehicle's own timestamp is its simulated clock (the wall clock at start 
 simulated time, so ahead of the wall clock with --speedup above 1), raised by every
 newer accepted timestamp; a new stream may be at most 60 s behind it."""
 
+FAULTS_HELP = """\
+--faults FILE: a TOML list of [[fault]] tables, each started at the first tick at or after
+"at" (simulated s) and ended "duration" s later (absent: for good), a line printed at each:
+  kind = "link_down" | "motor" | "battery" | "gps_loss" | "reboot" | "refuse_arm"
+  vehicles = [3, 4]   (system ids)    at = 20.0    duration = 10.0
+  link_down: direction = "up" | "down" | "both" (default); motor: motor = 1 (1-4);
+  battery: drop_v = 1.0 (volts lost at once) or drain = 5.0 (times faster);
+  reboot: silent for duration (default 5 s), then back disarmed on the ground;
+  refuse_arm: text = "PreArm: Compass not calibrated" (the failing pre-arm check)."""
+
 GPS_HELP = """\
 The error of the position the vehicles report (GLOBAL_POSITION_INT, GPS_RAW_INT,
 LOCAL_POSITION_NED); the simulated truth, and the --truth-log, do not move."""
@@ -266,6 +279,13 @@ def _add_field_arguments(p: argparse.ArgumentParser) -> None:
         help="vehicles V (3, 1-4, 2,5-7 or all) report a position offset N m north, E m "
         "east, U m up from simulated time T0 s (included) to T1 s (not); e.g. "
         "3:20:23:200,0,0; glitches that overlap add up (repeatable)",
+    )
+    g = p.add_argument_group("faults (none by default)", FAULTS_HELP)
+    g.add_argument(
+        "--faults",
+        default=None,
+        metavar="FILE",
+        help="faults on a schedule of simulated time (see above)",
     )
     g = p.add_argument_group("truth")
     g.add_argument(
@@ -447,6 +467,8 @@ class Sim:
     """The --state-dir signing keys, if any."""
     signing_source: str | None = None
     """Where the start's signing keys came from (None: no vehicle signs at start)."""
+    faults: faults_mod.Faults | None = None
+    """The --faults schedule, if any."""
 
 
 def system_ids(count: int) -> list[int]:
@@ -486,6 +508,7 @@ def build(args: argparse.Namespace) -> Sim:
         xy = layout_positions(args.count, args.layout, spread, args.min_separation, rng)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    schedule = _load_faults(args.faults)
     store, saved = _load_state(args.state_dir, args.count)
     keystore, keys, signing_source = _load_keys(args)
     sysids = boot_sysids(system_ids(args.count), saved)
@@ -506,6 +529,14 @@ def build(args: argparse.Namespace) -> Sim:
             fleet.set_signing_key(i, key)
     if keystore is not None:
         fleet.on_signing_key = keystore.save
+    faults = None
+    if schedule is not None:
+        try:
+            faults = faults_mod.Faults(
+                schedule, fleet, seed=args.seed, announce=_announce, source=args.faults
+            )
+        except faults_mod.FaultError as exc:
+            raise UsageError(f"--faults {exc}") from None
     impairment, position_error = field_conditions(args, args.count)
     fleet.telemetry.position_error = position_error
     link = _link(fleet, args)
@@ -519,7 +550,22 @@ def build(args: argparse.Namespace) -> Sim:
             link.close()
             raise UsageError(f"--truth-log {args.truth_log}: {exc.strerror or exc}") from None
         server.after_tick.append(truth.tick)
-    return Sim(world, fleet, server, ltp, store, truth, keystore, signing_source)
+    return Sim(world, fleet, server, ltp, store, truth, keystore, signing_source, faults)
+
+
+def _load_faults(path: str | None) -> tuple[faults_mod.Fault, ...] | None:
+    """The --faults schedule (None without it); UsageError naming the file, fault and key."""
+    if path is None:
+        return None
+    try:
+        return faults_mod.load(path)
+    except faults_mod.FaultError as exc:
+        raise UsageError(f"--faults {exc}") from None
+
+
+def _announce(line: str) -> None:
+    """A fault's start or end line, on stdout at once."""
+    print(f"{PROG}: {line}", flush=True)
 
 
 def link_base(args: argparse.Namespace) -> impair.ChannelSpec:
@@ -690,6 +736,9 @@ def field_lines(sim: Sim, args: argparse.Namespace) -> list[str]:
                 f"gps glitch: vehicles {who} from {g.start_s:g} s to {g.end_s:g} s: "
                 f"{g.north_m:g} m north, {g.east_m:g} m east, {g.up_m:g} m up"
             )
+    if sim.faults is not None:
+        n = len(sim.faults.faults)
+        out.append(f"faults: {n} scheduled from {args.faults}")
     if sim.truth is not None:
         out.append(f"truth log {sim.truth.path} at {1.0 / sim.truth.period_s:g} Hz")
     return out
@@ -713,6 +762,9 @@ def field_summary(sim: Sim) -> list[str]:
     out = []
     if sim.server.link.impair is not None:
         out += sim.server.link.impair.summary_lines()
+    if sim.faults is not None:
+        f = sim.faults
+        out.append(f"faults: {f.started} of {len(f.faults)} started, {f.ended} ended")
     if sim.truth is not None:
         out.append(f"truth log {sim.truth.path}: {sim.truth.rows} rows")
     return out

@@ -25,13 +25,15 @@ def ok(states: VehicleStates) -> np.ndarray:
     """(N,) bool: ArduCopter's pre-arm checks pass (the SYS_STATUS PREARM_CHECK health).
 
     They are: a GPS fix if the current mode needs one, no GCS failsafe
-    (AP_Arming_Copter::gcs_failsafe_check), and the battery at or above
-    BATT_ARM_VOLT when that is set. An armed vehicle passes: ArduCopter stops
-    running them once armed.
+    (AP_Arming_Copter::gcs_failsafe_check), the battery at or above
+    BATT_ARM_VOLT when that is set, and no failing check of a ``refuse_arm`` fault
+    (:mod:`sitl.faults`). An armed vehicle passes: ArduCopter stops running them once
+    armed.
     """
     needs_gps = np.isin(states.mode, _NEEDS_GPS)
     gps = states.gps_ok() | ~needs_gps
-    return states.armed | (gps & ~states.failsafe_gcs & ~battery.below_arming(states))
+    passing = gps & ~states.failsafe_gcs & ~battery.below_arming(states) & ~states.prearm_fault
+    return states.armed | passing
 
 
 def failures(states: VehicleStates, i: int) -> list[str]:
@@ -42,4 +44,6 @@ def failures(states: VehicleStates, i: int) -> list[str]:
         texts.append(TEXT_GCS_FAILSAFE_ON)
     if battery.below_arming(states)[i]:
         texts.append(battery.TEXT_BATTERY_LOW)
+    if states.prearm_fault[i]:
+        texts.extend(states.prearm_texts[i])
     return texts

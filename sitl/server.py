@@ -28,7 +28,10 @@ One process, one thread, one ``select.epoll`` loop:
   :mod:`sitl.impair`), each datagram in and out passes its vehicle's impaired channel
   for its direction; what is not due at once waits in that direction's heap and is
   handled (in) or sent (out) at the first tick at or after its due time
-  (:meth:`Link.tick`). Without it nothing on the path changes.
+  (:meth:`Link.tick`). Without it nothing on the path changes. A vehicle whose link is
+  down (``Fleet.set_link``, ``--faults``) is cut in the Fleet, the same for every link:
+  its outbox stays empty and ``Fleet.handle`` drops what comes in; a datagram of it still
+  in an impaired heap when its link goes down is lost too.
 * **Clock.** Simulated time advances in ticks of ``tick_s`` (10 ms: four 400 Hz
   physics steps), against an absolute wall-clock deadline ``t0 + k tick_s /
   speedup`` that does not drift. Each tick: queued guided targets become
@@ -216,6 +219,7 @@ class Link:
     """
 
     stats: LinkStats
+    fleet: Fleet
     kind = "udp"
     """The transport, for the start-up and summary lines."""
     impair: Impairment | None = None
@@ -246,10 +250,21 @@ class Link:
             self.flush()
             return
         for row, payload in imp.up.due(now):
-            self._deliver(row, payload)
+            self._deliver(row, payload)  # Fleet.handle drops it if the link is down now
         self.flush()
+        outbox = self.fleet.outbox
         for row, payload in imp.down.due(now):
-            self._emit(row, payload)
+            if not outbox[row].muted:  # sent before the link went down: lost in the air
+                self._emit(row, payload)
+
+    def _submit_up(self, row: int, payload, nbytes: int) -> int:
+        """An inbound payload of vehicle ``row`` offered to its impaired channel now: how
+        many copies arrive at once (the rest wait in the heap). None while its link is
+        down (``Fleet.set_link``): sent into the cut, it is lost even if it would arrive
+        after the link is back."""
+        if row in self.fleet.deaf:
+            return 0
+        return self.impair.up.submit(self.fleet.world.time_s, row, payload, nbytes)
 
     def _deliver(self, row: int, payload) -> None:
         """An impaired inbound payload of vehicle ``row`` arrives (links with impairments)."""
@@ -324,7 +339,7 @@ class VehiclePorts(Link):
                     self.peer[i] = addr
             if self.impair is not None:
                 payload = (moved, data)
-                for _ in range(self.impair.up.submit(fleet.world.time_s, i, payload, len(data))):
+                for _ in range(self._submit_up(i, payload, len(data))):
                     self._deliver(i, payload)
                 continue
             verified = fleet.signing.verified
@@ -487,7 +502,7 @@ class TcpVehiclePorts(Link):
             stats.bytes_in += len(data)
             if self.impair is not None:
                 chunk = (self.generation[i], data)
-                for _ in range(self.impair.up.submit(fleet.world.time_s, i, chunk, len(data))):
+                for _ in range(self._submit_up(i, chunk, len(data))):
                     self._deliver(i, chunk)
                 continue
             msgs, bad = parse_stream(parser, data)
@@ -663,7 +678,10 @@ class SharedPort(Link):
         elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and not fleet.signing.active:
             # every vehicle at once; with signing, each vehicle checks it (the loop below)
             fleet.heartbeat_from(m.get_srcSystem())
-            fleet.counters["rx_messages"] += 1
+            rx = fleet.counters["rx_messages"]
+            rx += 1
+            if fleet.deaf:  # a vehicle whose link is down never got it
+                rx[list(fleet.deaf)] -= 1
         else:
             for i in range(fleet.n):
                 _handle(fleet, i, m)
@@ -685,10 +703,9 @@ class SharedPort(Link):
             else:
                 for i in range(fleet.n):
                     groups.setdefault(i, []).append(m)
-        now = fleet.world.time_s
         for i, group in groups.items():
             payload = (moved, tuple(group))
-            for _ in range(self.impair.up.submit(now, i, payload, nbytes)):
+            for _ in range(self._submit_up(i, payload, nbytes)):
                 self._deliver(i, payload)
 
     def _deliver(self, row: int, payload: tuple) -> None:

@@ -13,7 +13,7 @@ integer of their Enum (:mod:`sitl.modes`), so the vectorised code compares ints.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -21,6 +21,20 @@ from sitl.modes import BOOT_MODE, LandedState, Target
 
 _ON_GROUND = int(LandedState.ON_GROUND)
 _IN_AIR = int(LandedState.IN_AIR)
+NO_FS_PRIORITY = 127
+"""battery_fs_priority before any battery failsafe (INT8_MAX, as ArduPilot starts it)."""
+KEPT_BY_REBOOT = frozenset(
+    {
+        "params",
+        "battery_used_mah",
+        "battery_current_a",
+        "battery_drain",
+        "gps_lost",
+        "prearm_fault",
+        "prearm_texts",
+    }
+)
+"""What :meth:`VehicleStates.reboot` leaves as it was."""
 
 
 @dataclass(eq=False)
@@ -72,6 +86,34 @@ class VehicleStates:
     """(N,) mAh: charge drawn from the battery since boot."""
     battery_current_a: np.ndarray
     """(N,) A: the current drawn now (:mod:`sitl.battery`)."""
+    battery_drain: np.ndarray
+    """(N,) factor: the charge drains this many times faster than the current says (1: as
+    it should; a ``battery`` fault with ``drain``, :mod:`sitl.faults`)."""
+    battery_failsafe: np.ndarray
+    """(N,) int8: the battery failsafe reached, 0 none, 1 low, 2 critical
+    (:mod:`sitl.battery`); it only ever rises, until a reboot."""
+    battery_fs_priority: np.ndarray
+    """(N,) int8: the rank of the last battery failsafe action taken (0 highest;
+    :data:`NO_FS_PRIORITY` before any), as AP_BattMonitor's _highest_failsafe_priority."""
+    battery_low_since: np.ndarray
+    """(N,) s: since when the voltage has been below BATT_LOW_VOLT while armed (inf: it
+    is not)."""
+    battery_crit_since: np.ndarray
+    """(N,) s: since when the voltage has been below BATT_CRT_VOLT while armed (inf: it
+    is not)."""
+    boot_s: np.ndarray
+    """(N,) s: simulated time of the vehicle's last boot (0, or the end of a ``reboot``
+    fault); its time_boot_ms count from there."""
+    gps_lost: np.ndarray
+    """(N,) bool: the GPS receiver lost its fix (a ``gps_loss`` fault): no fix whatever
+    SIM_GPS_DISABLE says, and the reported position dead-reckons."""
+    failsafe_ekf: np.ndarray
+    """(N,) bool: in ArduCopter's EKF failsafe (no position estimate it trusts)."""
+    prearm_fault: np.ndarray
+    """(N,) bool: a failing pre-arm check put there by a ``refuse_arm`` fault; its
+    STATUSTEXTs are in :attr:`prearm_texts`."""
+    prearm_texts: list[tuple[str, ...]]
+    """Per vehicle: the STATUSTEXTs of its ``refuse_arm`` faults (empty: none)."""
     params: dict[str, np.ndarray]
     """Parameter name (:data:`sitl.paramtable.PARAMS`) -> (N,) values in its own unit."""
 
@@ -110,8 +152,35 @@ class VehicleStates:
             speed_override=np.full((n, 3), np.nan),
             battery_used_mah=np.zeros(n),
             battery_current_a=np.full(n, current_a),
+            battery_drain=np.ones(n),
+            battery_failsafe=np.zeros(n, dtype=np.int8),
+            battery_fs_priority=np.full(n, NO_FS_PRIORITY, dtype=np.int8),
+            battery_low_since=np.full(n, np.inf),
+            battery_crit_since=np.full(n, np.inf),
+            boot_s=np.zeros(n),
+            gps_lost=np.zeros(n, dtype=bool),
+            failsafe_ekf=np.zeros(n, dtype=bool),
+            prearm_fault=np.zeros(n, dtype=bool),
+            prearm_texts=[()] * n,
             params=params,
         )
+
+    def reboot(self, rows: np.ndarray, position_enu: np.ndarray, now: float) -> None:
+        """Vehicles ``rows`` boot again at ``now`` (s), on the ground at ``position_enu``
+        ((K, 3) m, ENU: the new origin and home): every row as :meth:`boot` makes it but
+        what survives a reboot, the parameters, the battery's charge (the pack is the same;
+        its drain factor is hardware) and what faults put there (:data:`KEPT_BY_REBOOT`)."""
+        rows = np.asarray(rows, dtype=np.int64)
+        fresh = VehicleStates.boot(
+            np.asarray(position_enu, dtype=float).reshape(-1, 3),
+            np.ones(rows.size, dtype=bool),
+            {},
+            current_a=0.0,
+        )
+        for f in fields(self):
+            if f.name not in KEPT_BY_REBOOT:
+                getattr(self, f.name)[rows] = getattr(fresh, f.name)
+        self.boot_s[rows] = now
 
     @property
     def n(self) -> int:
@@ -123,5 +192,5 @@ class VehicleStates:
         return self.armed & (self.landed_state != _ON_GROUND)
 
     def gps_ok(self) -> np.ndarray:
-        """(N,) bool: the GPS has a 3D fix."""
-        return self.params["SIM_GPS_DISABLE"] == 0
+        """(N,) bool: the GPS has a 3D fix (not disabled by SIM_GPS_DISABLE, not lost)."""
+        return (self.params["SIM_GPS_DISABLE"] == 0) & ~self.gps_lost

@@ -83,6 +83,7 @@ STREAMS: tuple[Stream, ...] = (
     ),
     Stream(M.MAVLINK_MSG_ID_ATTITUDE, "ATTITUDE", 4.0, M.MAV_DATA_STREAM_EXTRA1),
     Stream(M.MAVLINK_MSG_ID_SYSTEM_TIME, "SYSTEM_TIME", 1.0, M.MAV_DATA_STREAM_EXTRA3),
+    Stream(M.MAVLINK_MSG_ID_BATTERY_STATUS, "BATTERY_STATUS", 1.0, M.MAV_DATA_STREAM_EXTRA3),
     Stream(M.MAVLINK_MSG_ID_HOME_POSITION, "HOME_POSITION", 0.2, -1),
 )
 STREAM_INDEX = {s.msg_id: k for k, s in enumerate(STREAMS)}
@@ -117,6 +118,16 @@ FLIGHT_SW_VERSION = (4 << 24) | (5 << 16) | (7 << 8) | M.FIRMWARE_VERSION_TYPE_O
 _TARGET_MASK_POS = 0xFDF8  # ArduPilot's: ignore velocity, acceleration, yaw, yaw rate
 _TARGET_MASK_POSVEL = 0xFDC0
 _TARGET_MASK_VEL = 0xFDC7
+_NO_CELL = 0xFFFF
+"""BATTERY_STATUS.voltages: UINT16_MAX, no such cell (only the first carries the pack)."""
+_CHARGE_STATE = np.array(
+    [
+        M.MAV_BATTERY_CHARGE_STATE_OK,
+        M.MAV_BATTERY_CHARGE_STATE_LOW,
+        M.MAV_BATTERY_CHARGE_STATE_CRITICAL,
+    ]
+)
+"""BATTERY_STATUS.charge_state by battery failsafe level, as get_mavlink_charge_state."""
 
 
 def _ints(x: np.ndarray, lo: int, hi: int) -> list[int]:
@@ -173,6 +184,7 @@ class Telemetry:
             M.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position_ned,
             M.MAVLINK_MSG_ID_ATTITUDE: self._attitude,
             M.MAVLINK_MSG_ID_SYSTEM_TIME: self._system_time,
+            M.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             M.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             M.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
@@ -186,6 +198,12 @@ class Telemetry:
         self.position_error: PositionError | None = None
         """The error of the reported position (--gps-wander, --gps-glitch), added to the
         truth in GLOBAL_POSITION_INT, GPS_RAW_INT and LOCAL_POSITION_NED; None: none."""
+        self._rebooted = False
+        """A vehicle booted again (:meth:`reset_streams`): time_boot_ms differ per vehicle."""
+        self.drift_enu: np.ndarray | None = None
+        """(N, 3) m, ENU: the dead-reckoning error of vehicles without a GPS fix (a
+        ``gps_loss`` fault, :mod:`sitl.faults`), added to the reported position as
+        :attr:`position_error` is; None: none."""
 
     # ---- rates ----------------------------------------------------------------------------
     def set_interval(self, i: int, msg_id: int, interval_us: float) -> int:
@@ -224,6 +242,13 @@ class Telemetry:
             if s.group >= 0 and group in (s.group, M.MAV_DATA_STREAM_ALL):
                 self.interval[k, i] = value
                 self.next_due[k, i] = self._next_any = self.world.time_s
+
+    def reset_streams(self, i: int) -> None:
+        """Vehicle i's streams back to their defaults, due at once (a vehicle that booted
+        again: its ``boot_s`` is now, and its time_boot_ms count from there)."""
+        self._rebooted = True
+        self.interval[:, i] = np.maximum(self.default_interval, self.tick_s)
+        self.next_due[:, i] = self._next_any = self.world.time_s
 
     # ---- sending --------------------------------------------------------------------------
     def tick(self, now: float) -> None:
@@ -293,6 +318,8 @@ class Telemetry:
         health = np.full(rows.size, SENSORS_PRESENT, dtype=np.int64)
         health &= ~np.where(vs.gps_ok()[rows], 0, M.MAV_SYS_STATUS_SENSOR_GPS)
         health &= ~np.where(prearm.ok(vs)[rows], 0, M.MAV_SYS_STATUS_PREARM_CHECK)
+        # ArduCopter: the battery is unhealthy once it has failsafed
+        health &= ~np.where(vs.battery_failsafe[rows] > 0, M.MAV_SYS_STATUS_SENSOR_BATTERY, 0)
         mv = _ints(battery.voltage(vs)[rows] * 1000.0, 0, 65535)
         ca = _ints(vs.battery_current_a[rows] * 100.0, -1, 32767)
         pct = _ints(battery.remaining(vs)[rows] * 100.0, 0, 100)
@@ -310,9 +337,24 @@ class Telemetry:
 
     def _reported(self, rows: np.ndarray, pos: np.ndarray, now: float) -> np.ndarray:
         """(K, 3) m, ENU: positions ``pos`` of ``rows`` as the vehicles report them."""
-        if self.position_error is None:
-            return pos
-        return pos + self.position_error.offset_enu(now)[rows]
+        if self.position_error is not None:
+            pos = pos + self.position_error.offset_enu(now)[rows]
+        if self.drift_enu is not None:
+            pos = pos + self.drift_enu[rows]
+        return pos
+
+    def _boot_ms(self, rows: np.ndarray, now: float) -> list[int]:
+        """Each row's time_boot_ms at ``now`` (ms since its last boot, wrapping at 2^32)."""
+        if not self._rebooted:  # all booted at 0
+            return [int(now * 1e3) & 0xFFFFFFFF] * rows.size
+        since = (now - self.states.boot_s[rows]) * 1e3
+        return (since.astype(np.int64) & 0xFFFFFFFF).tolist()
+
+    def _boot_us(self, rows: np.ndarray, now: float) -> list[int]:
+        """Each row's microseconds since its last boot at ``now`` (time_usec)."""
+        if not self._rebooted:
+            return [int(now * 1e6)] * rows.size
+        return ((now - self.states.boot_s[rows]) * 1e6).astype(np.int64).tolist()
 
     def _gps_raw_int(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -322,17 +364,19 @@ class Telemetry:
         lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         speed = np.hypot(vel[:, 0], vel[:, 1])
         cog = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
-        fix = np.where(ok, M.GPS_FIX_TYPE_3D_FIX, M.GPS_FIX_TYPE_NO_FIX).tolist()
+        # no fix: NO_FIX with SIM_GPS_DISABLE, NO_GPS (0) for a receiver lost (gps_loss)
+        none = np.where(vs.gps_lost[rows], M.GPS_FIX_TYPE_NO_GPS, M.GPS_FIX_TYPE_NO_FIX)
+        fix = np.where(ok, M.GPS_FIX_TYPE_3D_FIX, none).tolist()
         lat_i = _ints(np.where(ok, lat * 1e7, 0), -900000000, 900000000)
         lon_i = _ints(np.where(ok, lon * 1e7, 0), -1800000000, 1800000000)
         alt_i = _ints(np.where(ok, alt * 1e3, 0), -(2**31), 2**31 - 1)
         vel_i = _ints(speed * 100.0, 0, 65534)
         cog_i = _ints(np.where(speed > 0.2, cog * 100.0, 0), 0, 35999)
         sats = np.where(ok, 10, 0).tolist()
-        t_us = int(now * 1e6)
+        t_us = self._boot_us(rows, now)
         for k, i in enumerate(rows.tolist()):
             self.mav[i].gps_raw_int_send(
-                t_us,
+                t_us[k],
                 fix[k],
                 lat_i[k],
                 lon_i[k],
@@ -364,10 +408,10 @@ class Telemetry:
         ve = _ints(vel[:, 0] * 100.0, -32768, 32767)
         vd = _ints(-vel[:, 2] * 100.0, -32768, 32767)
         hdg_i = [h % 36000 for h in _ints(hdg * 100.0, 0, 36000)]
-        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        t_ms = self._boot_ms(rows, now)
         for k, i in enumerate(rows.tolist()):
             self.mav[i].global_position_int_send(
-                t_ms, lat_i[k], lon_i[k], alt_i[k], rel_i[k], vn[k], ve[k], vd[k], hdg_i[k]
+                t_ms[k], lat_i[k], lon_i[k], alt_i[k], rel_i[k], vn[k], ve[k], vd[k], hdg_i[k]
             )
 
     def _local_position_ned(self, rows: np.ndarray, now: float) -> None:
@@ -376,9 +420,9 @@ class Telemetry:
         d = self._reported(rows, w.position_enu[rows], now) - vs.origin_enu[rows]
         v = w.velocity_enu[rows]
         ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2], v[:, 1], v[:, 0], -v[:, 2]]))
-        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        t_ms = self._boot_ms(rows, now)
         for k, i in enumerate(rows.tolist()):
-            self.mav[i].local_position_ned_send(t_ms, *ned[k])
+            self.mav[i].local_position_ned_send(t_ms[k], *ned[k])
 
     def _attitude(self, rows: np.ndarray, now: float) -> None:
         w = self.world
@@ -389,9 +433,9 @@ class Telemetry:
                 [e[:, 0], -e[:, 1], yaw_ned(e[:, 2]), rate[:, 0], -rate[:, 1], -rate[:, 2]]
             )
         )
-        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        t_ms = self._boot_ms(rows, now)
         for k, i in enumerate(rows.tolist()):
-            self.mav[i].attitude_send(t_ms, *att[k])
+            self.mav[i].attitude_send(t_ms[k], *att[k])
 
     def _extended_sys_state(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -400,9 +444,34 @@ class Telemetry:
 
     def _system_time(self, rows: np.ndarray, now: float) -> None:
         t_unix = int((self.unix_epoch_s + now) * 1e6)
-        t_ms = int(now * 1e3) & 0xFFFFFFFF
-        for i in rows.tolist():
-            self.mav[i].system_time_send(t_unix, t_ms)
+        t_ms = self._boot_ms(rows, now)
+        for k, i in enumerate(rows.tolist()):
+            self.mav[i].system_time_send(t_unix, t_ms[k])
+
+    def _battery_status(self, rows: np.ndarray, now: float) -> None:
+        """As GCS_MAVLINK::send_battery_status for battery 1 without cell voltages: the pack's
+        voltage in the first cell, current, charge used, charge left, and the failsafe
+        level as the charge state."""
+        vs = self.states
+        mv = _ints(battery.voltage(vs)[rows] * 1000.0, 0, _NO_CELL - 1)
+        ca = _ints(vs.battery_current_a[rows] * 100.0, -1, 32767)
+        used = _ints(vs.battery_used_mah[rows], 0, 2**31 - 1)
+        pct = _ints(battery.remaining(vs)[rows] * 100.0, 0, 100)
+        state = _CHARGE_STATE[np.clip(vs.battery_failsafe[rows], 0, 2)].tolist()
+        for k, i in enumerate(rows.tolist()):
+            self.mav[i].battery_status_send(
+                0,
+                M.MAV_BATTERY_FUNCTION_UNKNOWN,
+                M.MAV_BATTERY_TYPE_UNKNOWN,
+                32767,  # INT16_MAX: no temperature
+                [mv[k]] + [_NO_CELL] * 9,
+                ca[k],
+                used[k],
+                -1,  # energy not measured
+                pct[k],
+                0,
+                state[k],
+            )
 
     def _home_position(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -413,10 +482,10 @@ class Telemetry:
         alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
         d = home - vs.origin_enu[rows]
         ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2]]))
-        t_us = int(now * 1e6)
+        t_us = self._boot_us(rows, now)
         for k, i in enumerate(rows.tolist()):
             self.mav[i].home_position_send(
-                lat_i[k], lon_i[k], alt_i[k], *ned[k], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us
+                lat_i[k], lon_i[k], alt_i[k], *ned[k], [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, t_us[k]
             )
 
     def _position_target(self, rows: np.ndarray, now: float) -> None:
@@ -437,10 +506,10 @@ class Telemetry:
         lon_i = _ints(np.where(vel_only, 0, lon * 1e7), -1800000000, 1800000000)
         alt_f = _floats(np.where(vel_only, 0.0, alt))
         v = _floats(np.column_stack([vel[:, 1], vel[:, 0], -vel[:, 2]]))
-        t_ms = int(now * 1e3) & 0xFFFFFFFF
+        t_ms = self._boot_ms(rows, now)
         for k, i in enumerate(rows.tolist()):
             self.mav[i].position_target_global_int_send(
-                t_ms,
+                t_ms[k],
                 M.MAV_FRAME_GLOBAL,
                 mask[k],
                 lat_i[k],

@@ -26,7 +26,10 @@ live in :mod:`sitl.telemetry` (:attr:`Fleet.telemetry`, built here over the same
 states and encoders). A vehicle with a MAVLink 2 signing key (:attr:`Fleet.signing`,
 :mod:`sitl.signing`; ``--signing-key`` or SETUP_SIGNING) signs all it sends, and
 :meth:`Fleet.handle` drops, counted, every frame that fails its check before anything
-else looks at it. This module must not import swarmgcs.
+else looks at it. A vehicle's link may be cut (:meth:`Fleet.set_link`, the ``link_down``
+and ``reboot`` faults of :mod:`sitl.faults`): what it sends never reaches its outbox, what
+it is sent never reaches :meth:`Fleet.handle`, on every transport alike. This module must
+not import swarmgcs.
 """
 
 from __future__ import annotations
@@ -102,12 +105,19 @@ _MODE_RTL = int(Mode.RTL)
 _MODE_LAND = int(Mode.LAND)
 _MODE_STABILIZE = int(Mode.STABILIZE)
 
+TEXT_CRASH = "Crash: Disarming"
+"""ArduCopter's crash check (severity EMERGENCY) before it disarms a vehicle that fell."""
+TEXT_EKF_VARIANCE = "EKF variance"
+"""ArduCopter's ekf_check (severity CRITICAL) when the EKF failsafe starts."""
+TEXT_EKF_CLEARED = "EKF Failsafe Cleared"
+
 ACCEPTED = mavlink.MAV_RESULT_ACCEPTED
 DENIED = mavlink.MAV_RESULT_DENIED
 TEMPORARILY_REJECTED = mavlink.MAV_RESULT_TEMPORARILY_REJECTED
 FAILED = mavlink.MAV_RESULT_FAILED
 UNSUPPORTED = mavlink.MAV_RESULT_UNSUPPORTED
 
+SEVERITY_EMERGENCY = mavlink.MAV_SEVERITY_EMERGENCY
 SEVERITY_CRITICAL = mavlink.MAV_SEVERITY_CRITICAL
 SEVERITY_WARNING = mavlink.MAV_SEVERITY_WARNING
 SEVERITY_INFO = mavlink.MAV_SEVERITY_INFO
@@ -138,16 +148,20 @@ class VehicleCommand:
 
 
 class _Sink:
-    """A pymavlink ``file``: frames written by one vehicle's MAVLink object land in its outbox."""
+    """A pymavlink ``file``: frames written by one vehicle's MAVLink object land in its outbox
+    (none while it is ``muted``: its link is down, :meth:`Fleet.set_link`)."""
 
-    __slots__ = ("dirty", "frames", "row")
+    __slots__ = ("dirty", "frames", "muted", "row")
 
     def __init__(self, row: int, dirty: list[int]) -> None:
         self.row = row
         self.frames: list[bytes] = []
         self.dirty = dirty
+        self.muted = False
 
     def write(self, frame: bytes) -> None:
+        if self.muted:
+            return
         if not self.frames:
             self.dirty.append(self.row)
         self.frames.append(frame)
@@ -203,6 +217,13 @@ class Fleet:
         """Every vehicle's autopilot state (mode, arming, targets, timers, battery, parameters)."""
         self._failsafe_slot = self._check_slot(world.time_s)
         """The last FS_GCS_CHECK_PERIOD_S slot of simulated time the check ran in."""
+        self._battery_slot = math.floor(world.time_s * battery.FS_CHECK_HZ + _SLOT_EPS)
+        """The last 10 Hz slot of simulated time the battery failsafe was checked in."""
+        self.deaf: set[int] = set()
+        """Rows whose inbound link is down: nothing sent to them reaches them."""
+        self.on_tick: Callable[[float], object] | None = None
+        """Called with the simulated time at the start of every :meth:`tick`, before the
+        mode logic (the ``--faults`` schedule, :mod:`sitl.faults`)."""
 
         self.counters = {
             name: np.zeros(n, dtype=np.int64)
@@ -295,7 +316,10 @@ class Fleet:
     # ---- messages in -----------------------------------------------------------------------
     def handle(self, i: int, msg: mavlink.MAVLink_message) -> bool:
         """React to one decoded message for vehicle ``i``; False if it was not for us, unknown,
-        or refused by the signing check (then nothing at all happens: no reply, no change)."""
+        or refused by the signing check (then nothing at all happens: no reply, no change),
+        or its inbound link is down (:meth:`set_link`: it never arrived)."""
+        if self.deaf and i in self.deaf:
+            return False
         if self._signing_keys[i] is not None:
             verdict = self.signing.check(i, msg)
             if verdict is not Verdict.ACCEPTED:
@@ -324,7 +348,20 @@ class Fleet:
             sel = np.zeros(self.n, dtype=bool)
             sel[rows] = True
             mine &= sel
+        if self.deaf:
+            mine[list(self.deaf)] = False
         self.states.gcs_seen[mine] = self.now
+
+    def set_link(self, i: int, *, up: bool, down: bool) -> None:
+        """Vehicle i's link: ``up`` (ground station -> vehicle) and ``down`` (vehicle ->
+        ground station) working or cut. Cut down, nothing it sends reaches its outbox (so
+        leaves on no transport); cut up, nothing sent to it reaches :meth:`handle` or
+        :meth:`heartbeat_from`. The one place every link type goes through."""
+        self.outbox[i].muted = not down
+        if up:
+            self.deaf.discard(i)
+        else:
+            self.deaf.add(i)
 
     def _on_heartbeat(self, i: int, msg) -> None:
         if msg.get_srcSystem() == self.states.params["SYSID_MYGCS"][i]:
@@ -374,8 +411,8 @@ class Fleet:
         # No COMMAND_ACK: SETUP_SIGNING is a message, and ArduPilot answers none.
 
     def _on_timesync(self, i: int, msg) -> None:
-        if msg.tc1 == 0:  # a request: answer with our clock (ns of simulated time)
-            self.mav[i].timesync_send(int(self.now * 1e9), msg.ts1)
+        if msg.tc1 == 0:  # a request: answer with our clock (ns since boot)
+            self.mav[i].timesync_send(int((self.now - self.states.boot_s[i]) * 1e9), msg.ts1)
 
     # ---- commands ------------------------------------------------------------------------
     def _on_command_long(self, i: int, msg) -> None:
@@ -755,6 +792,8 @@ class Fleet:
         """Mode logic for every vehicle after the world advanced ``dt`` seconds."""
         vs = self.states
         now = self.now
+        if self.on_tick is not None:
+            self.on_tick(now)
         if vs.armed.any():
             flying = vs.flying()
             self.guided.tick(now, dt, flying)
@@ -773,6 +812,12 @@ class Fleet:
         if self.signing.active:
             self._tick_signing(now)
         battery.tick(vs, self.world.rotor_speed, self._thrust_coefficient, dt)
+        slot = math.floor(now * battery.FS_CHECK_HZ + _SLOT_EPS)
+        if slot > self._battery_slot:
+            self._battery_slot = slot
+            timing = np.isfinite(vs.battery_low_since) | np.isfinite(vs.battery_crit_since)
+            if vs.armed.any() or timing.any():
+                self._tick_battery_failsafe(now)
 
     @staticmethod
     def _check_slot(time_s: float) -> int:
@@ -913,6 +958,95 @@ class Fleet:
                 self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
         elif not self.set_mode(i, Mode.RTL):
             self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+
+    def _tick_battery_failsafe(self, now: float) -> None:
+        """AP_BattMonitor::check_failsafes at 10 Hz: a vehicle whose battery reached a higher
+        failsafe level says so and, if the level's action ranks at least as high as the one
+        taken before (ArduCopter's _failsafe_priorities), takes it."""
+        vs = self.states
+        level = battery.failsafe_check(vs, now)
+        rising = level > vs.battery_failsafe
+        if not rising.any():
+            return
+        volts = battery.voltage(vs)
+        for i in np.flatnonzero(rising).tolist():
+            new = int(level[i])
+            vs.battery_failsafe[i] = new
+            self.text(
+                i,
+                SEVERITY_WARNING,
+                battery.failsafe_text(new, float(volts[i]), float(vs.battery_used_mah[i])),
+            )
+            name = "BATT_FS_CRT_ACT" if new == battery.FS_CRITICAL else "BATT_FS_LOW_ACT"
+            action = int(vs.params[name][i])
+            rank = battery.action_priority(action)
+            if rank <= vs.battery_fs_priority[i]:
+                vs.battery_fs_priority[i] = rank
+                self._battery_failsafe_action(i, action)
+
+    def _battery_failsafe_action(self, i: int, action: int) -> None:
+        """Copter::handle_battery_failsafe: on the ground disarm, else do ``action`` (a
+        BATT_FS_*_ACT value; this SITL has no SmartRTL or mission, so 3 and 6 are RTL, 4
+        LAND)."""
+        vs = self.states
+        if vs.landed_state[i] == _ON_GROUND:
+            self._disarm(i)
+            self.text(i, SEVERITY_WARNING, "Battery Failsafe - Disarming")
+            return
+        self.text(i, SEVERITY_WARNING, "Battery Failsafe")
+        if action in (1, 4):
+            self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+        elif action in (2, 3, 6):
+            if not self.set_mode(i, Mode.RTL):
+                self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+        elif action == 5:
+            self._disarm(i)  # terminate: the motors stop where it is
+        elif action == 7 and not self.set_mode(i, Mode.BRAKE):
+            self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+
+    def crash(self, i: int) -> None:
+        """Vehicle i fell (a failed motor) and hit the ground: ArduCopter's crash check says
+        so and disarms it."""
+        if self.states.armed[i]:
+            self.text(i, SEVERITY_EMERGENCY, TEXT_CRASH)
+            self._disarm(i)
+
+    def ekf_failsafe(self, i: int) -> None:
+        """Copter::failsafe_ekf_event for vehicle i (its EKF lost the position): in a mode
+        that needs a position (or with FS_EKF_ACTION 3 in any), LAND after a pause (ALT_HOLD,
+        action 2, is not modelled: LAND as its fallback)."""
+        vs = self.states
+        if vs.failsafe_ekf[i] or vs.params["FS_EKF_THRESH"][i] <= 0 or not vs.armed[i]:
+            return
+        vs.failsafe_ekf[i] = True
+        self.text(i, SEVERITY_CRITICAL, TEXT_EKF_VARIANCE)
+        spec = MODES[Mode(int(vs.mode[i]))]
+        if vs.mode[i] == _MODE_LAND:
+            return  # already landing (without GPS)
+        if not spec.requires_gps and vs.params["FS_EKF_ACTION"][i] != 3:
+            return
+        self.set_mode(i, Mode.LAND, land_pause_s=LAND_PAUSE_S)
+        self.text(i, SEVERITY_CRITICAL, f"EKF Failsafe: changed to {MODES[Mode.LAND].name} Mode")
+
+    def ekf_failsafe_clear(self, i: int) -> None:
+        """Copter::failsafe_ekf_off_event: the position is back; the mode is not given back."""
+        if self.states.failsafe_ekf[i]:
+            self.states.failsafe_ekf[i] = False
+            self.text(i, SEVERITY_CRITICAL, TEXT_EKF_CLEARED)
+
+    def reboot(self, i: int) -> None:
+        """Vehicle i boots again now, on the ground under where it is (see
+        :meth:`World.place_on_ground`): disarmed in the boot mode, its autopilot state as at
+        power-on (:meth:`VehicleStates.reboot`: parameters, charge and faults kept), its
+        streams at their defaults, queued guided targets dropped, time_boot_ms from 0."""
+        world = self.world
+        world.place_on_ground([i])
+        vs = self.states
+        epoch = int(vs.epoch[i])
+        vs.reboot(np.array([i]), world.position_enu[i : i + 1], self.now)
+        vs.epoch[i] = epoch + 1  # what was queued before is dropped
+        self._apply_cascade_params(i)
+        self.telemetry.reset_streams(i)
 
     # ---- summary ---------------------------------------------------------------------------
     def totals(self) -> dict[str, int]:

@@ -120,6 +120,9 @@ class World:
         """None while every vehicle runs frame's cascade, else (cached frame, rows) per group."""
         self._stepper: _Step | None = None
         """The step's buffers and constants, made at the first step."""
+        self.failed_rotors: np.ndarray | None = None
+        """(N, n_rotors) bool: rotors that produce no thrust whatever they are commanded (a
+        ``motor`` fault, :mod:`sitl.faults`); None: all work."""
 
     # ---- read-outs ------------------------------------------------------------------
     @property
@@ -180,6 +183,34 @@ class World:
         if self.gps is None:
             return pos, vel
         return self.gps.fix(pos, vel, dt_since_last_s)
+
+    def place_on_ground(self, rows: np.ndarray | list[int]) -> None:
+        """Put vehicles ``rows`` at rest on the ground under where they are, level, facing as
+        they face, rotors stopped and OFF, landed (a rebooted vehicle, as if it had fallen
+        there); their setpoints hold that place."""
+        rows = np.atleast_1d(np.asarray(rows, dtype=np.int64))
+        state = self.state.copy()  # a new array, as every step makes (views held stay)
+        state[rows, 2] = 0.0
+        state[rows, 3:6] = 0.0
+        state[rows, 10:13] = 0.0
+        state[rows, 6:10] = dynamics.level_attitude(state[rows, 6:10])
+        self.state = state
+        for name in ("rotor_speed", "rotor_command", "acceleration_enu"):
+            value = getattr(self, name).copy()  # the step's arrays are new each step
+            value[rows] = 0.0
+            setattr(self, name, value)
+        self.motors[rows] = Motors.OFF
+        on_ground = self.on_ground.copy()
+        on_ground[rows] = True
+        self.on_ground = on_ground
+        timer = self.landed_timer_s.copy()
+        timer[rows] = np.maximum(timer[rows], LAND_DETECT_S)
+        self.landed_timer_s = timer
+        sp = self.setpoints
+        sp.position_enu[rows] = state[rows, 0:3]
+        sp.velocity_enu[rows] = 0.0
+        sp.position_valid[rows] = True
+        sp.yaw_rad[rows] = self.euler[rows, 2]
 
     # ---- the step -------------------------------------------------------------------
     def step(self, steps: int = 1) -> None:
@@ -516,6 +547,8 @@ class _Step:
             command[idle] = self.idle_speed
         if off.size:
             command[off] = 0.0
+        if world.failed_rotors is not None:
+            command[world.failed_rotors] = 0.0
 
         # dynamics.step: eqs. 21-22, semi-implicit Euler, the exponential map, the ground
         np.matmul(mul(R, R, self.r2), self.allocation_t, self.wrench)
