@@ -32,6 +32,7 @@ def swarmgcs(*args: str, stdin: str | None = None) -> subprocess.CompletedProces
     )  # fmt: skip
 
 
+@pytest.mark.slow  # `python -m swarmgcs` processes: about 1.5 s of imports each
 def test_keygen_writes_32_random_bytes_readable_by_the_owner_only(tmp_path):
     a, b = tmp_path / "a.key", tmp_path / "b.key"
     r = swarmgcs("keygen", str(a))
@@ -45,6 +46,7 @@ def test_keygen_writes_32_random_bytes_readable_by_the_owner_only(tmp_path):
     assert "Traceback" not in again.stderr
 
 
+@pytest.mark.slow  # `python -m swarmgcs` processes: about 1.5 s of imports each
 def test_keygen_from_a_passphrase_gives_mavproxys_key(tmp_path):
     k = tmp_path / "p.key"
     r = swarmgcs("keygen", str(k), "--passphrase", stdin="correct horse\n")
@@ -62,6 +64,7 @@ def test_a_key_file_of_the_wrong_size_is_refused_naming_the_file(tmp_path, size)
         load_key(k)
 
 
+@pytest.mark.slow  # `python -m swarmgcs` processes: about 1.5 s of imports each
 def test_every_command_refuses_a_bad_key_file_in_one_line_with_exit_2(tmp_path):
     k = tmp_path / "bad.key"
     k.write_bytes(os.urandom(31))
