@@ -37,6 +37,8 @@ READY_TIMEOUT_S = 30.0
 DUPLICATE_SETTLE_S = 2.0
 """s: after a shared system id is first heard, listen this long so the refusal names every
 connection that shares it (each vehicle heartbeats at 1 Hz)."""
+VEHICLES_PER_NETWORK = 250
+"""System ids 1-250 are vehicles on one network (255 is the ground station)."""
 
 
 class FlyError(Exception):
@@ -106,8 +108,10 @@ class EmbeddedSitl:
         speedup: float,
         truth_log: Path | None = None,
         signing_key: Path | None = None,
+        faults: Path | None = None,
     ) -> None:
         s = m.sitl
+        self.mission_faults = s.fault
         self.count = s.count
         self.base_port = _free_udp_block(s.base_port, s.count)
         home = ",".join(f"{x:.7f}" if i < 2 else f"{x:.2f}" for i, x in enumerate(s.home))
@@ -145,6 +149,10 @@ class EmbeddedSitl:
             self.argv += ["--truth-log", str(truth_log)]
         if signing_key is not None:  # every vehicle starts with the ground station's key
             self.argv += ["--signing-key", str(signing_key)]
+        self.faults = faults
+        """The mission's [[sitl.fault]] as the simulator's --faults file (written at start)."""
+        if s.fault and faults is not None:
+            self.argv += ["--faults", str(faults)]
         self.proc: subprocess.Popen[str] | None = None
         self.lines: list[str] = []
 
@@ -153,9 +161,22 @@ class EmbeddedSitl:
         last = self.base_port + self.count - 1
         return f"udpout:127.0.0.1:{self.base_port}-{last}"
 
+    @property
+    def networks(self) -> list[str]:
+        """One connection string per network of up to 250 vehicles: the simulator gives
+        vehicle i system id i % 250 + 1 on its own port, so each block of 250 ports is a
+        system-id space of its own (vehicle id = network * 256 + system id)."""
+        out = []
+        for first in range(0, self.count, VEHICLES_PER_NETWORK):
+            last = min(first + VEHICLES_PER_NETWORK, self.count) - 1
+            out.append(f"udpout:127.0.0.1:{self.base_port + first}-{self.base_port + last}")
+        return out
+
     def start(self, log_path: Path) -> None:
         """Start it with its output going straight to ``log_path`` (no pipe that could
         break if this process dies), and wait for its ready line."""
+        if self.faults is not None and "--faults" in self.argv:
+            self.faults.write_text("".join(f.toml() for f in self.mission_faults))
         with open(log_path, "w") as out:
             self.proc = subprocess.Popen(
                 self.argv, stdout=out, stderr=subprocess.STDOUT, text=True,
@@ -204,7 +225,13 @@ async def _fly(args: argparse.Namespace) -> int:
     log_dir.mkdir(parents=True, exist_ok=True)
     sitl = None
     if not urls:
-        sitl = EmbeddedSitl(m, speedup, truth_log=log_dir / "truth.csv", signing_key=key_path)
+        sitl = EmbeddedSitl(
+            m,
+            speedup,
+            truth_log=log_dir / "truth.csv",
+            signing_key=key_path,
+            faults=log_dir / "faults.toml",
+        )
         print(
             f"{PROG}: starting the embedded SITL: {sitl.count} vehicles on UDP "
             f"127.0.0.1:{sitl.base_port}-{sitl.base_port + sitl.count - 1}, x{speedup:g}"
@@ -343,8 +370,10 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
     expected = m.sitl.count if sitl is not None else shared
     capacity = _capacity_bytes_s(urls, m.link.baud)
     plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity, signed=key is not None)
+    many = sitl is not None and sitl.count > VEHICLES_PER_NETWORK
+    where = {"networks": sitl.networks} if many else {"urls": urls}  # type: ignore[union-attr]
     gcs = GroundStation(
-        urls,
+        **where,
         origin=origin,
         clock=clock,
         system_id=m.swarm.gcs_system_id,

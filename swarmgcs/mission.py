@@ -16,6 +16,7 @@ Unknown keys and wrong types are refused with the file, the line and the key.
 from __future__ import annotations
 
 import functools
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -133,10 +134,78 @@ class GpsGlitch:
         return f"{self.vehicle}:{self.start:g}:{self.end:g}:{n:g},{e:g},{u:g}"
 
 
+FAULT_KINDS = ("link_down", "motor", "battery", "gps_loss", "reboot", "refuse_arm")
+_FAULT_KEYS = {
+    "link_down": ("direction",),
+    "motor": ("motor",),
+    "battery": ("drop_v", "drain"),
+    "gps_loss": (),
+    "reboot": (),
+    "refuse_arm": ("text",),
+}
+"""The keys of [[sitl.fault]] that belong to one kind only."""
+
+
+@dataclass(frozen=True)
+class SitlFault:
+    """[[sitl.fault]]: a fault the embedded SITL injects at a simulated time (it is given
+    them as `python -m sitl --faults FILE`, whose schema these keys are)."""
+
+    kind: str = field(default="link_down", metadata={"choices": FAULT_KINDS})
+    """link_down, motor (the vehicle falls), battery, gps_loss, reboot or refuse_arm."""
+    vehicles: tuple[int, ...] = ()
+    """Vehicle ids it strikes."""
+    at: float = field(default=0.0, metadata={"min": 0.0})
+    """s of simulated time it starts."""
+    duration: float | None = field(default=None, metadata={"positive": True})
+    """s it lasts; none: for good (reboot: the silence before it is back, 5 s)."""
+    direction: str | None = field(default=None, metadata={"choices": ("up", "down", "both")})
+    """link_down: ground station -> vehicle (up), vehicle -> ground station (down), both."""
+    motor: int | None = field(default=None, metadata={"min": 1, "max": 4})
+    """motor: which motor stops."""
+    drop_v: float | None = field(default=None, metadata={"positive": True})
+    """battery: a sudden drop of the pack's voltage (V)..."""
+    drain: float | None = field(default=None, metadata={"positive": True})
+    """battery: ...or the charge drains this many times faster."""
+    text: str | None = None
+    """refuse_arm: the failing pre-arm check's STATUSTEXT."""
+
+    def toml(self) -> str:
+        """This fault as a [[fault]] table of the simulator's --faults file."""
+        lines = [
+            "[[fault]]",
+            f'kind = "{self.kind}"',
+            f"vehicles = [{', '.join(str(v) for v in self.vehicles)}]",
+            f"at = {self.at!r}",
+        ]
+        for key in ("duration", "direction", "motor", "drop_v", "drain", "text"):
+            value = getattr(self, key)
+            if value is not None:
+                lines.append(f"{key} = {json.dumps(value)}")
+        return "\n".join(lines) + "\n"
+
+
+def _check_faults(doc: Document, faults: tuple[SitlFault, ...]) -> None:
+    for i, f in enumerate(faults):
+        where = f"sitl.fault[{i}]"
+        if not f.vehicles:
+            raise doc.error(f"{where}.vehicles", "must name at least one vehicle")
+        if any(v < 1 for v in f.vehicles):
+            raise doc.error(f"{where}.vehicles", "vehicle ids are 1 or more")
+        for kind, keys in _FAULT_KEYS.items():
+            for key in keys:
+                if kind != f.kind and getattr(f, key) is not None:
+                    raise doc.error(f"{where}.{key}", f"belongs to kind '{kind}', not '{f.kind}'")
+        if f.kind == "battery" and (f.drop_v is None) == (f.drain is None):
+            raise doc.error(f"{where}.kind", "a battery fault takes one of drop_v or drain")
+
+
 @dataclass(frozen=True)
 class Sitl:
-    count: int = field(default=20, metadata={"min": 1, "max": 250})
-    """Number of simulated vehicles (system ids 1..count)."""
+    count: int = field(default=20, metadata={"min": 1, "max": 5000})
+    """Number of simulated vehicles. Vehicle i (0-based) answers on UDP port base_port + i
+    as system id i % 250 + 1 on network i // 250: the ground station's vehicle id is
+    network * 256 + system id (1-250, then 257-506, 513-762, ...)."""
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     """(lat deg, lon deg, alt m AMSL) of the simulated home."""
     layout: str = field(default="random", metadata={"choices": ("random", "grid")})
@@ -153,6 +222,9 @@ class Sitl:
     """[sitl.link]: loss, latency, jitter, duplication and bandwidth of every vehicle's link."""
     glitch: tuple[GpsGlitch, ...] = ()
     """[[sitl.glitch]]: scheduled GPS glitches."""
+    fault: tuple[SitlFault, ...] = ()
+    """[[sitl.fault]]: scheduled faults (link down, motor, battery, GPS loss, reboot, a
+    pre-arm check that fails), in simulated time."""
     gps_wander: float = field(default=0.0, metadata={"min": 0.0})
     """m: std of the slow wander of the reported position (an EKF's error; 0: none)."""
     airframe: str = "f450"
@@ -362,6 +434,7 @@ def load(path: str | Path) -> Mission:
             raise doc.error(key, "must be a table")
         sections[key] = build(doc, cls, table, key)
     stages = _stages(doc, data.get("stage"))
+    _check_faults(doc, sections["sitl"].fault)
     try:
         sections["control"].law_params()
     except LawError as exc:

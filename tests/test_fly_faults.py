@@ -1,0 +1,101 @@
+"""[[sitl.fault]] in a mission (issue 13): the embedded SITL strikes on schedule, and the
+mission goes on as an operator would expect. A vehicle whose radio dies in the square is
+found lost, kept clear of, lands by its own failsafe, and the flight ends "completed with
+losses" (exit 3) with where and when it was last heard; by the simulator's truth."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from swarmgcs import mission as mission_mod
+from swarmgcs.link.ports import free_udp_block
+from swarmgcs.truth import true_min_separation
+
+ROOT = Path(__file__).resolve().parents[1]
+
+MISSION = """name = "fault-{name}"
+[sitl]
+count = 4
+layout = "grid"
+spread = 12.0
+seed = 2
+speedup = 4.0
+base_port = {port}
+{faults}
+[control]
+T = 0.1
+k_v = 0.3
+[[stage]]
+kind = "takeoff"
+altitude = 5.0
+timeout = 40.0
+[[stage]]
+kind = "formation"
+name = "square"
+shape = "square"
+spacing = 8.0
+altitude = 10.0
+tolerance = 0.5
+hold = 6.0
+timeout = 60.0
+[[stage]]
+kind = "land"
+timeout = 90.0
+[safety]
+abort_separation = 1.0
+geofence_radius = 200.0
+"""
+
+
+def write(tmp_path: Path, name: str, faults: str) -> Path:
+    path = tmp_path / f"{name}.toml"
+    port = free_udp_block(4, 26000)
+    path.write_text(MISSION.format(name=name, port=port, faults=faults))
+    return path
+
+
+def test_a_fault_key_of_another_kind_is_one_line_naming_it(tmp_path):
+    path = write(tmp_path, "bad", '[[sitl.fault]]\nkind = "motor"\nvehicles = [2]\ndrain = 5.0\n')
+    with pytest.raises(mission_mod.MissionError, match=r"sitl\.fault\[0\]\.drain.*'battery'"):
+        mission_mod.load(path)
+    empty = write(tmp_path, "empty", '[[sitl.fault]]\nkind = "reboot"\n')
+    with pytest.raises(mission_mod.MissionError, match=r"sitl\.fault\[0\]\.vehicles"):
+        mission_mod.load(empty)
+
+
+def test_the_faults_file_is_the_simulators_schema():
+    f = mission_mod.SitlFault(kind="battery", vehicles=(2, 3), at=12.5, drain=5.0)
+    assert f.toml() == '[[fault]]\nkind = "battery"\nvehicles = [2, 3]\nat = 12.5\ndrain = 5.0\n'
+
+
+@pytest.mark.slow  # a flight on the embedded SITL at x4
+@pytest.mark.timeout(240)
+def test_a_radio_that_dies_in_the_square_ends_completed_with_losses(tmp_path):
+    faults = '[[sitl.fault]]\nkind = "link_down"\nvehicles = [2]\nat = 20.0\n'
+    path = write(tmp_path, "radio", faults)
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
+         "--no-report"],
+        capture_output=True, text=True, timeout=220, cwd=ROOT,
+    )  # fmt: skip
+    said = out.stdout + out.stderr
+    assert out.returncode == 3, said[-4000:]
+    (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert summary["result"] == "completed with losses" and summary["landed"] == 3
+    assert all(s["completed"] for s in summary["stages"])
+    assert list(summary["lost"]) == ["2"]
+    # mission time starts when the runner does, a little after the simulator: before 20 s
+    assert 10.0 < summary["lost"]["2"]["last_heard_s"] < 20.0
+    assert "fault 1 link_down vehicles 2 at 20.00 s" in (flight / "sitl.log").read_text()
+    # the simulator's truth: nobody came near, and vehicle 2 landed by its own failsafe
+    assert true_min_separation(flight / "truth.csv").min_m >= 3.0
+    rows = np.loadtxt(flight / "truth.csv", delimiter=",", skiprows=1)
+    last = rows[rows[:, 0] == rows[:, 0].max()]
+    assert (last[:, 7] < 0.2).all(), last  # every vehicle, 2 included, on the ground
