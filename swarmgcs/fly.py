@@ -37,8 +37,6 @@ READY_TIMEOUT_S = 30.0
 DUPLICATE_SETTLE_S = 2.0
 """s: after a shared system id is first heard, listen this long so the refusal names every
 connection that shares it (each vehicle heartbeats at 1 Hz)."""
-VEHICLES_PER_NETWORK = 250
-"""System ids 1-250 are vehicles on one network (255 is the ground station)."""
 
 
 class FlyError(Exception):
@@ -160,17 +158,6 @@ class EmbeddedSitl:
     def urls(self) -> str:
         last = self.base_port + self.count - 1
         return f"udpout:127.0.0.1:{self.base_port}-{last}"
-
-    @property
-    def networks(self) -> list[str]:
-        """One connection string per network of up to 250 vehicles: the simulator gives
-        vehicle i system id i % 250 + 1 on its own port, so each block of 250 ports is a
-        system-id space of its own (vehicle id = network * 256 + system id)."""
-        out = []
-        for first in range(0, self.count, VEHICLES_PER_NETWORK):
-            last = min(first + VEHICLES_PER_NETWORK, self.count) - 1
-            out.append(f"udpout:127.0.0.1:{self.base_port + first}-{self.base_port + last}")
-        return out
 
     def start(self, log_path: Path) -> None:
         """Start it with its output going straight to ``log_path`` (no pipe that could
@@ -370,10 +357,8 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
     expected = m.sitl.count if sitl is not None else shared
     capacity = _capacity_bytes_s(urls, m.link.baud)
     plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity, signed=key is not None)
-    many = sitl is not None and sitl.count > VEHICLES_PER_NETWORK
-    where = {"networks": sitl.networks} if many else {"urls": urls}  # type: ignore[union-attr]
     gcs = GroundStation(
-        **where,
+        urls,
         origin=origin,
         clock=clock,
         system_id=m.swarm.gcs_system_id,

@@ -202,10 +202,8 @@ def _check_faults(doc: Document, faults: tuple[SitlFault, ...]) -> None:
 
 @dataclass(frozen=True)
 class Sitl:
-    count: int = field(default=20, metadata={"min": 1, "max": 5000})
-    """Number of simulated vehicles. Vehicle i (0-based) answers on UDP port base_port + i
-    as system id i % 250 + 1 on network i // 250: the ground station's vehicle id is
-    network * 256 + system id (1-250, then 257-506, 513-762, ...)."""
+    count: int = field(default=20, metadata={"min": 1, "max": 250})
+    """Number of simulated vehicles (system ids 1..count)."""
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     """(lat deg, lon deg, alt m AMSL) of the simulated home."""
     layout: str = field(default="random", metadata={"choices": ("random", "grid")})
