@@ -8,7 +8,7 @@ last known position and the column below it, swarmgcs/obstacles.py).
 
 Measured with the keep-out off (the law's point repulsion at its last position only): the
 others passed 1.75 m from where vehicle 5 really was, against the plan's 3 m; with it,
-4.10 m (`python3 /tmp/lostexp.py 4 off 12` / `... on 12`, this test's scenario, session 4).
+4.10 m (`python3 bench/lost_keepout.py`, this test's scenario).
 """
 
 from __future__ import annotations
