@@ -309,6 +309,11 @@ class Safety:
     lost_keepout_s: float = field(default=120.0, metadata={"min": 0.0})
     """s: how long after it was last heard a lost vehicle is kept clear of (0: never); by
     then a failsafe has landed it."""
+    battery_land_pct: float = field(default=15.0, metadata={"min": 0.0, "max": 100.0})
+    """%: a vehicle in the mission whose reported battery (SYS_STATUS) falls below this is
+    taken out and landed (or RTL, ``battery_action``) while the others fly on (0: never)."""
+    battery_action: str = field(default="land", metadata={"choices": ("land", "rtl")})
+    """What a vehicle under ``battery_land_pct`` does: land where it is, or RTL."""
     gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
     """What a vehicle does if the ground station falls silent in flight: before arming,
     each family's GCS failsafe is set (ArduPilot FS_GCS_ENABLE 5 or 1, PX4 NAV_DLL_ACT 3

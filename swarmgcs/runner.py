@@ -725,13 +725,18 @@ class Runner:
             self._watch_degraded()
             active = self.in_mission()
             if not np.array_equal(active, members):
-                gone = ids[members & ~active & ~self.degraded_mask()].tolist()
+                left = members & ~active & ~self.degraded_mask()
+                taken = np.isin(ids, list(self.landed_ids)) if self.landed_ids else left & False
+                gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
                 if gone and self.mission.safety.on_lost != "continue":
                     raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
+                out = ids[left & taken].tolist()
                 self.emit(
                     "reassign",
-                    f"vehicles {gone} lost or out: re-assigning the other {int(active.sum())}",
+                    f"vehicles {gone + out} lost or out: re-assigning the other "
+                    f"{int(active.sum())}",
                     lost=gone,
+                    out=out,
                 )
                 members, goals_of, starts = self._assign(spec, active)
             p = self.positions()
@@ -998,6 +1003,33 @@ class Runner:
             "missed": int(self.status.overruns),
         }
 
+    def _watch_battery(self) -> None:
+        """Once a second: vehicles in the mission whose reported battery is under
+        ``[safety] battery_land_pct`` leave it and land (or RTL) while the others fly on,
+        re-assigned; each is told once and named in the summary's ``dropped``."""
+        s = self.mission.safety
+        if s.battery_land_pct <= 0:
+            return
+        pct = np.asarray(self.gcs.table.battery_remaining[self.rows], dtype=float)
+        with np.errstate(invalid="ignore"):
+            low = self.in_mission() & (pct < s.battery_land_pct)
+        ids = [self.sysids[k] for k in np.flatnonzero(low).tolist()]
+        if not ids:
+            return
+        how = Command.LAND if s.battery_action == "land" else Command.RTL
+        why = {
+            sysid: f"battery {pct[k]:.0f} % (under {s.battery_land_pct:g} %): {s.battery_action}"
+            for sysid, k in zip(ids, np.flatnonzero(low).tolist(), strict=True)
+        }
+        self.dropped.update(why)
+        self.landed_ids.update(ids)  # out of the law at once; the command follows
+        self.emit(
+            "battery",
+            f"low battery, taken out of the mission: {grouped_lines(why)}; the others fly on",
+            sysids=ids,
+        )
+        self.request(Request(how, tuple(ids)))
+
     def _watch_realtime(self) -> None:
         """Once a second: the simulator's real-time factor; a warning when it falls under
         98 % of the speed-up asked (mission time follows it, so the flight is the same, only
@@ -1027,6 +1059,7 @@ class Runner:
         self._last_progress = wall
         self.relay_statustext()
         self._watch_realtime()
+        self._watch_battery()
         s = self.status
         held = int(self.degraded_mask().sum())
         recent = self.tick_ms[-100:]

@@ -99,3 +99,30 @@ def test_a_radio_that_dies_in_the_square_ends_completed_with_losses(tmp_path):
     rows = np.loadtxt(flight / "truth.csv", delimiter=",", skiprows=1)
     last = rows[rows[:, 0] == rows[:, 0].max()]
     assert (last[:, 7] < 0.2).all(), last  # every vehicle, 2 included, on the ground
+
+
+@pytest.mark.slow  # a flight on the embedded SITL at x4
+@pytest.mark.timeout(240)
+def test_a_draining_battery_is_landed_and_the_others_fly_on(tmp_path):
+    """Vehicle 3's battery drains 100 times too fast from 14 s: under [safety]
+    battery_land_pct (15 %) the ground station lands it and re-assigns the other three,
+    which complete the square; every vehicle is down at the end (exit 0)."""
+    faults = '[[sitl.fault]]\nkind = "battery"\nvehicles = [3]\nat = 14.0\ndrain = 100.0\n'
+    path = write(tmp_path, "battery", faults)
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
+         "--no-report"],
+        capture_output=True, text=True, timeout=220, cwd=ROOT,
+    )  # fmt: skip
+    said = out.stdout + out.stderr
+    assert out.returncode == 0, said[-4000:]
+    (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert summary["result"] == "ok" and summary["landed"] == 4
+    assert list(summary["dropped"]) == ["3"] and "battery" in summary["dropped"]["3"]
+    pct = float(summary["dropped"]["3"].split()[1])
+    assert 0.0 <= pct < 15.0
+    square = next(s for s in summary["stages"] if s["name"] == "square")
+    assert square["completed"] and square["final_rms_m"] < 0.5
+    assert "low battery, taken out of the mission: vehicle 3" in said
+    assert true_min_separation(flight / "truth.csv").min_m >= 3.0
