@@ -260,11 +260,13 @@ class Runner:
         return out
 
     def keep_outs(self) -> obstacles.KeepOut:
-        """The keep-outs of the lost vehicles that were in the air: each last known
-        position and the column below it, grown by its last speed for the time since it
-        was heard (``[safety] lost_keepout_*``), until ``lost_keepout_s`` has passed."""
+        """The keep-outs of the lost vehicles that were in the air, and of those whose
+        position is not believed (held: a GPS glitch or no fix, where BRAKE may be refused
+        and the vehicle's own failsafe lands it): each last known (believed) position and
+        the column below it, grown by its last speed for the time since that report
+        (``[safety] lost_keepout_*``), until ``lost_keepout_s`` has passed."""
         s = self.mission.safety
-        lost = self.lost_mask()
+        lost = self.lost_mask() | self.degraded_mask()
         t = self.gcs.table
         age = self.gcs.now() - t.last_position[self.rows]
         p = self.positions()

@@ -126,3 +126,31 @@ def test_a_draining_battery_is_landed_and_the_others_fly_on(tmp_path):
     assert square["completed"] and square["final_rms_m"] < 0.5
     assert "low battery, taken out of the mission: vehicle 3" in said
     assert true_min_separation(flight / "truth.csv").min_m >= 3.0
+
+
+@pytest.mark.slow  # a flight on the embedded SITL at x4
+@pytest.mark.timeout(240)
+def test_a_gps_that_loses_its_fix_is_not_believed_and_the_vehicle_lands_by_itself(tmp_path):
+    """Vehicle 2's GPS loses its fix in the square: its reports drift (0.5 m/s), BRAKE is
+    refused ("requires position", as ArduCopter) and its EKF failsafe lands it. The ground
+    station stops believing it at once (fix < 3D) and keeps clear of its last believed
+    position and the column below (a keep-out, as for a lost vehicle), the other three are
+    re-assigned, and nobody comes within 3 m (truth; 1.99 m with a point obstacle only)."""
+    faults = '[[sitl.fault]]\nkind = "gps_loss"\nvehicles = [2]\nat = 9.0\n'
+    path = write(tmp_path, "gps", faults)
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
+         "--no-report"],
+        capture_output=True, text=True, timeout=220, cwd=ROOT,
+    )  # fmt: skip
+    said = out.stdout + out.stderr
+    (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert "not believed, held (BRAKE): vehicle 2" in said, said[-4000:]
+    assert "EKF Failsafe" in said  # the vehicle's own words, relayed
+    assert summary["landed"] == 4, said[-3000:]
+    assert true_min_separation(flight / "truth.csv").min_m >= 3.0
+    rows = np.loadtxt(flight / "truth.csv", delimiter=",", skiprows=1)
+    last = rows[rows[:, 0] == rows[:, 0].max()]
+    assert (last[:, 7] < 0.2).all(), last
+    assert out.returncode == 0 and summary["result"] == "ok", said[-3000:]  # all down, safe
