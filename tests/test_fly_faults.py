@@ -60,6 +60,14 @@ def write(tmp_path: Path, name: str, faults: str) -> Path:
     return path
 
 
+def fly(path: Path, log_dir: Path) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(log_dir),
+         "--no-report"],
+        capture_output=True, text=True, timeout=220, cwd=ROOT,
+    )  # fmt: skip
+
+
 def test_a_fault_key_of_another_kind_is_one_line_naming_it(tmp_path):
     path = write(tmp_path, "bad", '[[sitl.fault]]\nkind = "motor"\nvehicles = [2]\ndrain = 5.0\n')
     with pytest.raises(mission_mod.MissionError, match=r"sitl\.fault\[0\]\.drain.*'battery'"):
@@ -79,11 +87,7 @@ def test_the_faults_file_is_the_simulators_schema():
 def test_a_radio_that_dies_in_the_square_ends_completed_with_losses(tmp_path):
     faults = '[[sitl.fault]]\nkind = "link_down"\nvehicles = [2]\nat = 20.0\n'
     path = write(tmp_path, "radio", faults)
-    out = subprocess.run(
-        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
-         "--no-report"],
-        capture_output=True, text=True, timeout=220, cwd=ROOT,
-    )  # fmt: skip
+    out = fly(path, tmp_path / "f")
     said = out.stdout + out.stderr
     assert out.returncode == 3, said[-4000:]
     (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
@@ -109,11 +113,7 @@ def test_a_draining_battery_is_landed_and_the_others_fly_on(tmp_path):
     which complete the square; every vehicle is down at the end (exit 0)."""
     faults = '[[sitl.fault]]\nkind = "battery"\nvehicles = [3]\nat = 14.0\ndrain = 100.0\n'
     path = write(tmp_path, "battery", faults)
-    out = subprocess.run(
-        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
-         "--no-report"],
-        capture_output=True, text=True, timeout=220, cwd=ROOT,
-    )  # fmt: skip
+    out = fly(path, tmp_path / "f")
     said = out.stdout + out.stderr
     assert out.returncode == 0, said[-4000:]
     (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
@@ -138,11 +138,7 @@ def test_a_gps_that_loses_its_fix_is_not_believed_and_the_vehicle_lands_by_itsel
     re-assigned, and nobody comes within 3 m (truth; 1.99 m with a point obstacle only)."""
     faults = '[[sitl.fault]]\nkind = "gps_loss"\nvehicles = [2]\nat = 9.0\n'
     path = write(tmp_path, "gps", faults)
-    out = subprocess.run(
-        [sys.executable, "-m", "swarmgcs", "fly", str(path), "--log-dir", str(tmp_path / "f"),
-         "--no-report"],
-        capture_output=True, text=True, timeout=220, cwd=ROOT,
-    )  # fmt: skip
+    out = fly(path, tmp_path / "f")
     said = out.stdout + out.stderr
     (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
     summary = json.loads((flight / "summary.json").read_text())

@@ -23,7 +23,7 @@ import pytest
 from inprocess import InProcessSitl, flying
 from virtualtime import run_virtual
 
-from swarmgcs import fly
+from swarmgcs import fly, obstacles
 from swarmgcs import mission as mission_mod
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.runner import Runner
@@ -33,7 +33,11 @@ LOST_ROW = 4  # vehicle 5
 SILENT_AFTER_S = 12.0  # s into the square
 
 
-async def fly_losing_one():
+async def fly_losing_one(row: int = LOST_ROW, after_s: float = SILENT_AFTER_S,
+                         keep_out: bool = True):  # fmt: skip
+    """The paper's mission in memory, vehicle ``row + 1`` silent ``after_s`` into the
+    square; ``keep_out=False`` turns the keep-outs off (bench/lost_keepout.py's control).
+    Returns (summary, what the runner said, truth, the simulator)."""
     m = mission_mod.load(ROOT / "missions" / "square_triangle.toml")
     sim = InProcessSitl.for_mission(m)
     rates = {"GLOBAL_POSITION_INT": 2.0 / m.law.T, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0,
@@ -42,6 +46,10 @@ async def fly_losing_one():
     async with GroundStation(origin=m.sitl.home, stream_rates=rates) as gcs, flying(sim, gcs):
         ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
         runner = Runner(m, gcs, ids, out=io.StringIO())
+        if not keep_out:
+            none = obstacles.keep_out(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0),
+                                      cap_m=0.0, margin_m=0.0)  # fmt: skip
+            runner.keep_outs = lambda: none  # type: ignore[method-assign]
 
         async def watch() -> None:
             square_at = None
@@ -50,16 +58,16 @@ async def fly_losing_one():
                 p = sim.world.position_enu
                 if runner.status.stage == "square" and square_at is None:
                     square_at = sim.world.time_s
-                due = square_at is not None and sim.world.time_s - square_at >= SILENT_AFTER_S
+                due = square_at is not None and sim.world.time_s - square_at >= after_s
                 if due and truth["silent_at"] is None:
-                    sim.link.silenced.add(LOST_ROW)
+                    sim.link.silenced.add(row)
                     truth["silent_at"] = sim.world.time_s
-                    truth["where"] = p[LOST_ROW].copy()
-                if truth["silent_at"] is not None and p[LOST_ROW, 2] > 0.3:
+                    truth["where"] = p[row].copy()
+                if truth["silent_at"] is not None and p[row, 2] > 0.3:
                     others = np.flatnonzero(p[:, 2] > 1.0)
-                    others = others[others != LOST_ROW]
+                    others = others[others != row]
                     if others.size:
-                        d = float(np.linalg.norm(p[others] - p[LOST_ROW], axis=1).min())
+                        d = float(np.linalg.norm(p[others] - p[row], axis=1).min())
                         truth["min_m"] = min(truth["min_m"], d)
 
         watcher = asyncio.ensure_future(watch())
