@@ -147,10 +147,11 @@ class EmbeddedSitl:
             self.argv += ["--truth-log", str(truth_log)]
         if signing_key is not None:  # every vehicle starts with the ground station's key
             self.argv += ["--signing-key", str(signing_key)]
-        self.faults = faults
-        """The mission's [[sitl.fault]] as the simulator's --faults file (written at start)."""
-        if s.fault and faults is not None:
-            self.argv += ["--faults", str(faults)]
+        self.faults = faults if s.fault else None
+        """Where the mission's [[sitl.fault]] go as the simulator's --faults file (written at
+        start); None without faults."""
+        if self.faults is not None:
+            self.argv += ["--faults", str(self.faults)]
         self.proc: subprocess.Popen[str] | None = None
         self.lines: list[str] = []
 
@@ -162,7 +163,7 @@ class EmbeddedSitl:
     def start(self, log_path: Path) -> None:
         """Start it with its output going straight to ``log_path`` (no pipe that could
         break if this process dies), and wait for its ready line."""
-        if self.faults is not None and "--faults" in self.argv:
+        if self.faults is not None:
             self.faults.write_text("".join(f.toml() for f in self.mission_faults))
         with open(log_path, "w") as out:
             self.proc = subprocess.Popen(

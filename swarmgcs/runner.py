@@ -283,8 +283,8 @@ class Runner:
         )
 
     def _note_lost(self) -> None:
-        """Remember when and where each vehicle was last heard the first time it is lost,
-        and say when a lost one is heard again."""
+        """Once a second: remember when and where each vehicle was last heard the first time
+        it is lost, and say when a lost one is heard again."""
         lost = self.lost_mask()
         t = self.gcs.table
         for k in np.flatnonzero(lost).tolist():
@@ -309,8 +309,9 @@ class Runner:
                 sysid=sysid,
                 **{k2: v for k2, v in self.lost_log[sysid].items() if k2 != "heard_again"},
             )
-        for sysid, entry in self.lost_log.items():
-            if not entry["heard_again"] and not lost[self.sysids.index(sysid)]:
+        for k, sysid in enumerate(self.sysids):
+            entry = self.lost_log.get(sysid)
+            if entry is not None and not entry["heard_again"] and not lost[k]:
                 entry["heard_again"] = True
                 self.emit("regained", f"vehicle {sysid} heard again", sysid=sysid)
 
@@ -378,6 +379,7 @@ class Runner:
             await self._bring_down(self.mission.safety.end)
         for task in list(self._tasks):  # nothing of the mission outlives it
             task.cancel()
+        self._note_lost()  # lost since the last progress line
         landed = self._landed_count()
         all_done = len(self.results) == len(self.mission.stages) and all(
             r.completed for r in self.results
@@ -728,7 +730,7 @@ class Runner:
             active = self.in_mission()
             if not np.array_equal(active, members):
                 left = members & ~active & ~self.degraded_mask()
-                taken = np.isin(ids, list(self.landed_ids)) if self.landed_ids else left & False
+                taken = np.isin(ids, list(self.landed_ids))
                 gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
                 if gone and self.mission.safety.on_lost != "continue":
                     raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
@@ -965,7 +967,7 @@ class Runner:
 
     def _on_link_event(self, ev: LinkEvent) -> None:
         if ev.kind is EventKind.SIGNING_REJECTED:
-            self._rejected[ev.sysid] = ev.detail.split("(", 1)[-1].rstrip(")")
+            self._rejected[ev.sysid] = ev.detail
 
     def relay_statustext(self) -> None:
         """The vehicles' warnings and errors (STATUSTEXT, WARNING or worse) since the last
@@ -1054,11 +1056,11 @@ class Runner:
             self._slow_sim = False
 
     def _progress(self) -> None:
-        self._note_lost()
         wall = self.clock.wall()
         if wall - self._last_progress < 1.0:
             return
         self._last_progress = wall
+        self._note_lost()
         self.relay_statustext()
         self._watch_realtime()
         self._watch_battery()

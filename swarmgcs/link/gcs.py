@@ -546,7 +546,7 @@ class GroundStation:
                     EventKind.SIGNING_REJECTED,
                     (network << 8) | (key >> 8),
                     now,
-                    f"component {key & 0xFF}: frames dropped by the signing check ({why})",
+                    f"{why} (component {key & 0xFF})",
                 )
 
     async def _keepalive_loop(self) -> None:
