@@ -54,6 +54,14 @@ async def climb_to(gcs: GroundStation, ids: list[int], alt: float, timeout: floa
     assert ok, f"altitudes {t.alt_rel[rows]} did not reach {alt}"
 
 
+def table_matches_truth(gcs: GroundStation, fleet: FakeFleet) -> bool:
+    try:
+        assert_table_matches_truth(gcs, fleet)
+    except AssertionError:
+        return False
+    return True
+
+
 def assert_table_matches_truth(gcs: GroundStation, fleet: FakeFleet) -> None:
     t = gcs.table
     ids = [v.sysid for v in fleet.vehicles]
@@ -96,6 +104,8 @@ async def _fly_twenty(shared_port: bool) -> None:
             3.0,
         )
         assert ok
+        # the table holds the last report: give the one after the climb time to arrive
+        await gcs.wait_until(lambda: table_matches_truth(gcs, fleet), 2.0)
         assert_table_matches_truth(gcs, fleet)
         assert gcs.link_stats()["bad_frames"] == 0
         assert float(np.max(gcs.table.packet_loss)) == 0.0
