@@ -9,6 +9,7 @@ Modules, one responsibility each:
 - ``state``       the array-backed vehicle state table
 - ``commands``    COMMAND_ACK machinery, typed errors, parameter value encoding
 - ``gcs``         GroundStation: dispatch, heartbeat, lost detection, streams, fleet, setpoints
+- ``forward``     Forwarder: the vehicles' MAVLink to and from other ground stations (--out)
 - ``status``      the ``swarmgcs status`` command
 """
 
@@ -25,6 +26,7 @@ from .commands import (
 )
 from .config import LinkConfig
 from .fleet import FleetError, FleetOperations, FleetResult
+from .forward import Forwarder, add_out_argument, parse_outs, start_forwarding
 from .gcs import EventKind, GroundStation, LinkEvent
 from .modes import Autopilot, CopterMode, FlightMode, ModeIntent, Px4Mode, decode_mode, resolve_mode
 from .state import TRACKED_MESSAGES, VehicleState, VehicleTable
@@ -43,6 +45,7 @@ __all__ = [
     "FleetOperations",
     "FleetResult",
     "FlightMode",
+    "Forwarder",
     "GroundStation",
     "LinkConfig",
     "LinkError",
@@ -58,8 +61,11 @@ __all__ = [
     "UnknownVehicleError",
     "VehicleState",
     "VehicleTable",
+    "add_out_argument",
     "decode_mode",
+    "parse_outs",
     "parse_url",
     "parse_urls",
     "resolve_mode",
+    "start_forwarding",
 ]

@@ -25,6 +25,7 @@ Data flows one way: bytes -> codec -> handler -> table; setpoints -> codec -> by
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import math
 from collections import deque
@@ -88,6 +89,10 @@ class EventKind(Enum):
     SIGNING_REJECTED = "signing_rejected"
     """Frames with this system id started to be dropped by the signing check (once per
     system and component): an attacker, or a vehicle without our key."""
+    OUTSIDE_COMMAND = "outside_command"
+    """Another ground station (a ``--out`` of ``forward.Forwarder``) sent this vehicle a
+    command that changes its mode or disarms it; the detail names the command and the
+    ``--out``. It was passed on."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,6 +162,7 @@ class GroundStation:
         """How each vehicle's streams were set up: "interval", "data_stream" or "failed"."""
         self._listeners: list[Callable[[LinkEvent], None]] = []
         self._taps: list[Callable[[bytes], None]] = []
+        self._inbound: list[Callable[[bytes, int], None]] = []
         if not isinstance(clock, MissionClock):
             clock = MissionClock(1.0, wall=clock)
         self.clock: MissionClock = clock
@@ -261,6 +267,7 @@ class GroundStation:
             raise ValueError(f"network {network} is outside 0-{MAX_NETWORKS - 1}")
         conn.network = network
         conn.taps = self._taps
+        conn.inbound = self._inbound
         await conn.open()
         self.connections.append(conn)
         if conn.needs_runner:
@@ -293,6 +300,17 @@ class GroundStation:
         self._taps.append(tap)
         for conn in self.connections:
             conn.taps = self._taps
+
+    def add_inbound_tap(self, tap: Callable[[bytes, int], None]) -> None:
+        """Call ``tap(data, network)`` with what every connection receives (each datagram,
+        each run of whole frames a stream read completed), as received, before it is
+        decoded; never with what we send. The forwarding to other ground stations
+        (``forward.Forwarder``). The hot path: keep it cheap."""
+        self._inbound.append(tap)
+
+    def remove_inbound_tap(self, tap: Callable[[bytes, int], None]) -> None:
+        with contextlib.suppress(ValueError):
+            self._inbound.remove(tap)
 
     def subscribe(self, listener: Callable[[LinkEvent], None]) -> None:
         """Call ``listener(event)`` for every LinkEvent (found, lost, regained, ...)."""

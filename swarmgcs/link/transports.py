@@ -28,6 +28,7 @@ __all__ = [
     "Peer",
     "SerialConnection",
     "TcpConnection",
+    "TcpServerConnection",
     "UdpConnection",
     "open_connection",
 ]
@@ -78,6 +79,10 @@ class Connection:
         """Called with whole MAVLink frames only (a tlog): every datagram in, every frame
         completed by a stream read (TCP, serial: a partial frame waits for the rest) and
         every frame out."""
+        self.inbound: list[Callable[[bytes, int], None]] = []
+        """Called with ``(data, network)`` for what came in only (every datagram, every
+        run of frames a stream read completed), as received and before it is decoded:
+        the forwarding of the vehicles' MAVLink to other ground stations."""
         self.peers: dict[Any, Peer] = {}
         self.bytes_in = 0
         self.bytes_out = 0
@@ -107,6 +112,9 @@ class Connection:
         if self.taps:
             for tap in self.taps:
                 tap(data)
+        if self.inbound:
+            for hook in self.inbound:
+                hook(data, self.network)
         msgs = self.codec.decode(data)
         if msgs:
             self.sink(peer, msgs)
@@ -117,6 +125,12 @@ class Connection:
     @property
     def local_address(self) -> Any:
         return None
+
+    @property
+    def backlog(self) -> int:
+        """Bytes written but not yet handed to the operating system (a slow far end)."""
+        t = getattr(self, "_transport", None)
+        return t.get_write_buffer_size() if t is not None else 0
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.url})"
@@ -219,10 +233,12 @@ class _StreamConnection(Connection):
         msgs = self._parser.feed(data)
         if not msgs:
             return
-        if self.taps:  # whole frames only: a read may end mid-frame (the rest comes next)
+        if self.taps or self.inbound:  # whole frames only: a read may end mid-frame
             frames = b"".join(m.get_msgbuf() for m in msgs)
             for tap in self.taps:
                 tap(frames)
+            for hook in self.inbound:
+                hook(frames, self.network)
         self.sink(self._peer, msgs)
 
     def _reset_parser(self) -> None:
@@ -311,6 +327,92 @@ class TcpConnection(_StreamConnection, asyncio.Protocol):
     def local_address(self) -> Any:
         t = self._transport
         return t.get_extra_info("sockname") if t is not None else None
+
+
+class TcpServerConnection(Connection):
+    """``tcpin:HOST:PORT``: listen for TCP clients; each client is a peer (its address),
+    read through its own StreamParser. What ``forward.Forwarder`` serves other ground
+    stations on; vehicles connect out, so this is no vehicle link."""
+
+    def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
+        super().__init__(url, codec, sink)
+        self._server: asyncio.Server | None = None
+        self._clients: dict[Any, _TcpClient] = {}
+
+    async def open(self) -> None:
+        loop = asyncio.get_running_loop()
+        try:
+            self._server = await loop.create_server(
+                lambda: _TcpClient(self), self.url.host, self.url.port
+            )
+        except OSError as exc:
+            raise LinkError(f"tcpin:{self.url.host}:{self.url.port}: cannot listen: {exc}") from exc
+
+    def write(self, data: bytes, addr: Any = None) -> None:
+        client = self._clients.get(addr)
+        t = client.transport if client is not None else None
+        if t is None or t.is_closing():
+            self.send_errors += 1
+            return
+        t.write(data)
+        self.bytes_out += len(data)
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+
+    @property
+    def backlog(self) -> int:
+        sizes = [c.transport.get_write_buffer_size() for c in self._clients.values() if c.transport]
+        return max(sizes, default=0)
+
+    def close(self) -> None:
+        super().close()
+        if self._server is not None:
+            self._server.close()
+            self._server = None
+        for c in list(self._clients.values()):
+            if c.transport is not None:
+                c.transport.close()
+
+    @property
+    def local_address(self) -> Any:
+        s = self._server
+        return s.sockets[0].getsockname() if s is not None and s.sockets else None
+
+
+class _TcpClient(asyncio.Protocol):
+    """One client of a TcpServerConnection."""
+
+    def __init__(self, server: TcpServerConnection) -> None:
+        self.server = server
+        self.transport: asyncio.Transport | None = None
+        self.parser = server.codec.stream_parser()
+        self.addr: Any = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        self.addr = transport.get_extra_info("peername")
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        s = self.server
+        s._clients[self.addr] = self
+        s.peers[self.addr] = Peer(s, self.addr)
+
+    def data_received(self, data: bytes) -> None:
+        s = self.server
+        s.bytes_in += len(data)
+        s.packets_in += 1
+        msgs = self.parser.feed(data)
+        if msgs:
+            s.sink(s.peers[self.addr], msgs)
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        s = self.server
+        s._clients.pop(self.addr, None)
+        s.peers.pop(self.addr, None)
+        self.transport = None
 
 
 class SerialConnection(_StreamConnection):
