@@ -347,6 +347,7 @@ def test_the_counters_add_up(routing):
     s = routing["stats"]
     assert s["datagrams_out"] >= len(routing["forwarded"])
     assert s["frames_in"] == 8 and s["send_errors"] == 0 and s["dropped_backlog"] == 0
+    assert s["our_system_id"] == 0  # the outside GCS is 250, we are 255
     # routed: heartbeat x5, request x1, broadcast x5, setpoint to 5 x1
     assert s["routed"] == 12
     assert routing["link"]["handler_errors"] == 0
@@ -411,21 +412,12 @@ def test_an_outside_mode_change_names_the_mode():
                 fwd = await start_forwarding(gcs, [f"udpout:127.0.0.1:{qgc.port}"])
                 await asyncio.sleep(1.0)
                 qgc.send(mav.MAVLink_set_mode_message(2, 1, 5))  # LOITER
+                alt_hold = (1, 2, 0, 0, 0, 0, 0)  # custom mode 2
                 qgc.send(
-                    mav.MAVLink_command_long_message(
-                        1,
-                        1,
-                        mav.MAV_CMD_DO_SET_MODE,
-                        0,
-                        1,
-                        2,
-                        0,
-                        0,
-                        0,
-                        0,
-                        0,  # ALT_HOLD
-                    )
+                    mav.MAVLink_command_long_message(1, 1, mav.MAV_CMD_DO_SET_MODE, 0, *alt_hold)
                 )
+                qgc.enc.srcSystem = 255  # an outside GCS left at QGroundControl's default id
+                qgc.send(mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GCS, 8, 0, 0, 4, 3))
                 await asyncio.sleep(0.5)
                 return [
                     (e.sysid, e.detail) for e in gcs.events if e.kind is EventKind.OUTSIDE_COMMAND
@@ -439,6 +431,70 @@ def test_an_outside_mode_change_names_the_mode():
         (2, f"SET_MODE LOITER from udpout:127.0.0.1:{fwd.outs[0].target.url.port}"),
     ]
     assert fwd.outs[0].commands == 2
+    assert fwd.outs[0].our_system_id == 1 and "our own system id" in fwd.describe()
+
+
+async def _two_networks() -> dict:
+    """Two simulators, each vehicles 1-2, on networks 0 and 1 (vehicle ids 1, 2, 257, 258),
+    one outside GCS per network."""
+    from swarmgcs.link.transports import MemoryConnection
+
+    homes = [HOME, (HOME[0] + 0.01, HOME[1], HOME[2])]  # 1.1 km apart: told apart by lat
+    sims = [InProcessSitl.build(2, home=h, layout="grid", min_separation=5.0) for h in homes]
+    got = [record_what_vehicles_get(sim) for sim in sims]
+    qgcs = [OutsideGcs(), OutsideGcs()]
+    res: dict = {}
+    try:
+        async with GroundStation(origin=HOME) as gcs:
+            tasks = []
+            for net, sim in enumerate(sims):
+                conn = MemoryConnection(f"sitl{net}", gcs.codec_of(net), gcs.sink, sim.link.receive)
+                sim.link.gcs = conn
+                tasks.append(asyncio.ensure_future(sim.run()))
+                await gcs.attach(conn, net)
+            try:
+                ids = await gcs.wait_ready(count=4, timeout=30.0)
+                res["ids"] = ids
+                outs = [f"udpout:127.0.0.1:{qgcs[0].port}", f"udpout:127.0.0.1:{qgcs[1].port}@1"]
+                fwd = await start_forwarding(gcs, outs)
+                await asyncio.sleep(2.0)
+                for q in qgcs:
+                    q.drain()
+                res["seen"] = [
+                    [(m.get_srcSystem(), m.lat * 1e-7) for m in q.of("GLOBAL_POSITION_INT")]
+                    for q in qgcs
+                ]
+                req = mav.MAVLink_command_long_message(
+                    1, 1, mav.MAV_CMD_REQUEST_MESSAGE, 0, 148, 0, 0, 0, 0, 0, 0
+                )
+                frame = qgcs[1].send(req)  # to system 1 of network 1: vehicle 257
+                await asyncio.sleep(0.5)
+                res["to"] = [frames_to(g, frame) for g in got]
+                res["stats"] = fwd.stats()
+            finally:
+                for t in tasks:
+                    t.cancel()
+                await asyncio.gather(*tasks, return_exceptions=True)
+    finally:
+        for q in qgcs:
+            q.close()
+    return res
+
+
+def test_an_out_serves_one_network_and_routes_within_it():
+    res = run_virtual(_two_networks(), timeout=60.0)
+    assert res["ids"] == [1, 2, 257, 258]
+    seen0, seen1 = res["seen"]
+    assert {s for s, _ in seen0} == {1, 2} and {s for s, _ in seen1} == {1, 2}
+    assert len(seen0) > 20 and len(seen1) > 20
+    # each outside GCS heard its own network only (the two fleets are 1.1 km apart)
+    assert all(abs(lat - HOME[0]) < 0.001 for _, lat in seen0)
+    assert all(abs(lat - HOME[0] - 0.01) < 0.001 for _, lat in seen1)
+    s0, s1 = res["stats"]
+    assert s0["network"] == 0 and s1["network"] == 1
+    assert s0["datagrams_out"] > 0 and s1["datagrams_out"] > 0
+    assert res["to"] == [set(), {0}]  # network 1's vehicle 1, not network 0's
+    assert s1["routed"] == 1 and s0["frames_in"] == 0
 
 
 async def _nobody_listening() -> dict:

@@ -218,6 +218,9 @@ class Out:
     """Datagrams not written to it because its backlog passed BACKLOG_BYTES."""
     commands: int = 0
     """Outside commands (mode changes, disarms) passed on, resends included."""
+    our_system_id: int = 0
+    """Its frames sent with the ground station's own system id (QGroundControl's default
+    is 255 too): vehicles cannot tell the two apart, e.g. for their GCS failsafe."""
     last_command: str = ""
     _events: dict[tuple[int, str], float] = field(default_factory=dict, repr=False)
 
@@ -253,6 +256,7 @@ class Out:
             "dropped_backlog": self.dropped_backlog,
             "send_errors": self.send_errors,
             "commands": self.commands,
+            "our_system_id": self.our_system_id,
         }
 
     def describe(self) -> str:
@@ -269,6 +273,7 @@ class Out:
                 (self.dropped_backlog, "skipped (slow reader)"),
                 (self.send_errors, "send errors"),
                 (self.commands, "mode/disarm commands"),
+                (self.our_system_id, "frames with our own system id (give it another)"),
             )
             if n
         ]
@@ -387,9 +392,13 @@ class Forwarder:
         gcs = self.gcs
         routes = gcs.routes
         base = o.network << 8
+        ours = gcs.config.system_id
         for m in msgs:
             o.frames_in += 1
-            msgid = m._header.msgId
+            h = m._header
+            if h.srcSystem == ours:
+                o.our_system_id += 1
+            msgid = h.msgId
             target = 0 if msgid == _HEARTBEAT else getattr(m, "target_system", 0)
             if target:
                 vid = base | target
