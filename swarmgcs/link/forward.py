@@ -5,9 +5,15 @@ A ``Forwarder`` attaches to an opened ``GroundStation`` and to one connection pe
 ``tcpin:HOST:PORT``, a serial device), so QGroundControl or MAVProxy can watch and command
 the vehicles beside the orchestrator:
 
-    fwd = await Forwarder(gcs, ["udpout:127.0.0.1:14550"]).open()  # closed with the gcs
-    ...
-    print(fwd.describe())                                            # counters, one line each
+    async with GroundStation(...) as gcs:
+        fwd = await start_forwarding(gcs, args.out)  # None without --out; closed with gcs
+        ...
+        if fwd is not None:
+            print(fwd.describe())                    # counters, one line per --out
+            summary["forward"] = fwd.stats()
+
+``add_out_argument(parser)`` adds the repeatable ``--out URL``; ``parse_outs(args.out)``
+checks the values before anything opens (ValueError, one line naming the value).
 
 Both ways:
 
