@@ -32,6 +32,8 @@ from swarmgcs.runner import COMPLETED_WITH_LOSSES, Command, Request, Runner
 
 PROG = "swarmgcs fly"
 SITL_START_TIMEOUT_S = 60.0
+SYSIDS_PER_NETWORK = 250
+"""Vehicles of the embedded SITL on one network (the simulator wraps system ids past 250)."""
 READY_TIMEOUT_S = 30.0
 """s: how long the vehicles have to be heard, with a position and a GPS fix."""
 DUPLICATE_SETTLE_S = 2.0
@@ -157,8 +159,27 @@ class EmbeddedSitl:
 
     @property
     def urls(self) -> str:
+        """Every vehicle's port, one connection string (for messages)."""
         last = self.base_port + self.count - 1
         return f"udpout:127.0.0.1:{self.base_port}-{last}"
+
+    @property
+    def networks(self) -> list[str]:
+        """One connection string per network of at most ``SYSIDS_PER_NETWORK`` vehicles:
+        past that the simulator's system ids wrap (vehicle ``i`` is system id
+        ``(i - 1) % 250 + 1``) and its own ports tell them apart, so the ground station's
+        vehicle id is ``network * 256 + system id``."""
+        return [
+            f"udpout:127.0.0.1:{self.base_port + a}-{self.base_port + min(a + n, self.count) - 1}"
+            for n in (SYSIDS_PER_NETWORK,)
+            for a in range(0, self.count, n)
+        ]
+
+    @property
+    def vehicle_ids(self) -> list[int]:
+        """The ground station's id of each simulated vehicle, in the simulator's order."""
+        n = SYSIDS_PER_NETWORK
+        return [(i // n) * 256 + i % n + 1 for i in range(self.count)]
 
     def start(self, log_path: Path) -> None:
         """Start it with its output going straight to ``log_path`` (no pipe that could
@@ -226,8 +247,9 @@ async def _fly(args: argparse.Namespace) -> int:
         )
         sitl.start(log_dir / "sitl.log")
         urls = sitl.urls
+    networks = sitl.networks if sitl is not None else [urls]
     try:
-        return await _fly_connected(args, m, urls, speedup, log_dir, sitl, key)
+        return await _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key)
     finally:
         if sitl is not None:
             sitl.stop()
@@ -242,12 +264,12 @@ def _one_vehicle_each(urls: str) -> int | None:
     return None
 
 
-def _add_truth(summary: dict, path: Path) -> None:
+def _add_truth(summary: dict, path: Path, vehicle_ids: list[int]) -> None:
     """The simulator's true closest approach of two airborne vehicles, into the summary."""
     from swarmgcs.truth import true_min_separation
 
     try:
-        sep = true_min_separation(path)
+        sep = true_min_separation(path, vehicle_ids=vehicle_ids)
     except (OSError, ValueError) as exc:  # the flight is over; say why the figure is missing
         print(f"{PROG}: warning: no true separation from {path}: {exc}", file=sys.stderr)
         return
@@ -349,7 +371,7 @@ def _missing(ids: list[int], expected: int | None) -> str:
     return f"; missing {compact_ids(gone)}" if gone else ""
 
 
-async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
+async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -> int:
     origin = m.swarm.origin or (m.sitl.home if sitl is not None else None)
     # On the embedded SITL mission time is the simulator's own (it may not hold the
     # speed-up asked); real vehicles fly on the wall clock.
@@ -359,7 +381,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
     capacity = _capacity_bytes_s(urls, m.link.baud)
     plan = mission_mod.plan_streams(expected or 1, m.law.T, capacity, signed=key is not None)
     gcs = GroundStation(
-        urls,
+        networks=networks,
         origin=origin,
         clock=clock,
         system_id=m.swarm.gcs_system_id,
@@ -383,7 +405,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
         if sitl is None:
             for warning in mission_mod.check_feasible(m, len(ids)):
                 print(f"{PROG}: warning: {warning}", file=sys.stderr)
-        print(f"{PROG}: {len(ids)} vehicles ready: {ids[0]}..{ids[-1]}")
+        print(f"{PROG}: {len(ids)} vehicles ready: {compact_ids(ids)}")
         print(f"{PROG}: {mission_mod.describe_budget(len(ids), m.law.T, key is not None)}")
         frame = gcs.origin
         log = FlightLog(
@@ -418,7 +440,7 @@ async def _fly_connected(args, m, urls, speedup, log_dir, sitl, key) -> int:
             else:
                 summary = await runner.run()
             if sitl is not None and sitl.truth_log is not None and sitl.truth_log.exists():
-                _add_truth(summary, sitl.truth_log)
+                _add_truth(summary, sitl.truth_log, sitl.vehicle_ids)
             summary["signing"] = _signing_summary(gcs, key is not None)
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):

@@ -202,8 +202,9 @@ def _check_faults(doc: Document, faults: tuple[SitlFault, ...]) -> None:
 
 @dataclass(frozen=True)
 class Sitl:
-    count: int = field(default=20, metadata={"min": 1, "max": 250})
-    """Number of simulated vehicles (system ids 1..count)."""
+    count: int = field(default=20, metadata={"min": 1, "max": 5000})
+    """Number of simulated vehicles (system ids 1..count; past 250 a network of 250 each:
+    vehicle id network * 256 + system id)."""
     home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
     """(lat deg, lon deg, alt m AMSL) of the simulated home."""
     layout: str = field(default="random", metadata={"choices": ("random", "grid")})

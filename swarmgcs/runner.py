@@ -911,8 +911,8 @@ class Runner:
         if res.failed:
             self.emit(
                 "warning",
-                f"{how} refused or unanswered by {res.failed}: "
-                + "; ".join(f"{s}: {res.errors[s]}" for s in res.failed[:5]),
+                f"{how} refused or unanswered by {compact_ids(res.failed)}: "
+                + grouped_lines({s: error_reason(res.errors[s]) for s in res.failed}),
                 failed=res.failed,
             )
         self.emit("descend", f"{how} sent to {len(res.succeeded)} vehicles")

@@ -9,6 +9,7 @@ what a collision would have been measured by.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,13 +26,20 @@ class TrueSeparation:
     t_s: float
     """s of simulated time when they did (NaN: never)."""
     pair: tuple[int, int]
-    """Their system ids ((0, 0): none)."""
+    """Their vehicle ids ((0, 0): none): the system ids, or ``vehicle_ids`` given."""
     samples: int
     """Time samples read."""
 
 
-def true_min_separation(path: str | Path, min_up_m: float = 1.0) -> TrueSeparation:
-    """The closest approach of two vehicles both higher than ``min_up_m`` in a truth log."""
+def true_min_separation(
+    path: str | Path, min_up_m: float = 1.0, vehicle_ids: Sequence[int] | None = None
+) -> TrueSeparation:
+    """The closest approach of two vehicles both higher than ``min_up_m`` in a truth log.
+
+    ``vehicle_ids``: the ground station's id of each vehicle in the log's vehicle order
+    (the rows of a sample are in that order), for a simulator whose system ids wrap past
+    250 (its ports tell them apart, so the ground station tells them apart by network);
+    without it the pair is named by the log's system ids."""
     with open(path) as f:
         f.readline()  # the header
         body = f.read()
@@ -41,6 +49,10 @@ def true_min_separation(path: str | Path, min_up_m: float = 1.0) -> TrueSeparati
     if data.size == 0:
         return TrueSeparation(math.inf, math.nan, (0, 0), 0)
     t, sysid, enu = data[:, 0], data[:, 1].astype(int), data[:, 5:8]
+    if vehicle_ids is not None:  # a sample's rows are in vehicle order: their index in it
+        first = np.flatnonzero(np.r_[True, t[1:] != t[:-1]])
+        index = np.arange(t.size) - np.repeat(first, np.diff(np.r_[first, t.size]))
+        sysid = np.asarray(vehicle_ids)[index]
     order = np.argsort(t, kind="stable")
     t, sysid, enu = t[order], sysid[order], enu[order]
     times, starts = np.unique(t, return_index=True)
