@@ -41,6 +41,7 @@ from sitl.server import (
     parse_udp_url,
 )
 from sitl.signing import REJECT_COUNTERS, KeyFileError, KeyStore, load_key
+from sitl.state import ARDUPILOT, PX4
 from sitl.truthlog import TruthLog
 from sitl.vehicle import Fleet
 from sitl.world import World
@@ -52,6 +53,7 @@ MAX_SHARED_VEHICLES = 250
 """System ids 1-250 are vehicles; 255 is the ground station."""
 MAX_PORT = 65535
 SYSID_PARAM = "SYSID_THISMAV"
+PX4_SYSID_PARAM = "MAV_SYS_ID"
 """Read at boot: a saved value is the vehicle's system id after a restart, as ArduPilot."""
 PROG = "sitl"
 
@@ -125,6 +127,37 @@ def _link_rule(text: str) -> impair.LinkRule:
         return impair.parse_link_spec(text)
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+AUTOPILOTS = {"ardupilot": ARDUPILOT, "px4": PX4}
+"""--autopilot names -> MAV_AUTOPILOT."""
+
+
+def _autopilot_of(text: str) -> tuple[frozenset[int] | None, str]:
+    """--autopilot-of VEHICLES=NAME -> (1-based vehicle numbers or None for all, name)."""
+    who, eq, name = text.partition("=")
+    name = name.strip().lower()
+    if not eq or name not in AUTOPILOTS:
+        raise argparse.ArgumentTypeError(
+            f"'{text}' is not VEHICLES=NAME with NAME one of {', '.join(AUTOPILOTS)}"
+        )
+    try:
+        return impair.parse_vehicles(who), name
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+def autopilots_of(args: argparse.Namespace) -> list[int]:
+    """Every vehicle's MAV_AUTOPILOT: --autopilot, then each --autopilot-of in order (a
+    later one wins). UsageError for a vehicle number past --count."""
+    out = [AUTOPILOTS[args.autopilot]] * args.count
+    for vehicles, name in args.autopilot_of or ():
+        numbers = range(1, args.count + 1) if vehicles is None else sorted(vehicles)
+        for v in numbers:
+            if v > args.count:
+                raise UsageError(f"--autopilot-of: vehicle {v} is past --count {args.count}")
+            out[v - 1] = AUTOPILOTS[name]
+    return out
 
 
 def _glitch(text: str) -> Glitch:
@@ -301,10 +334,30 @@ def _add_field_arguments(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
-        description="Simulated ArduPilot Copter vehicles (GUIDED, RTL, LAND, ...) on MAVLink/UDP.",
+        description="Simulated ArduPilot Copter (GUIDED, RTL, LAND, ...) or PX4 (--autopilot "
+        "px4: OFFBOARD, AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL, ...) vehicles on MAVLink/UDP.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--count", type=int, required=True, help="number of vehicles")
+    p.add_argument(
+        "--autopilot",
+        choices=tuple(AUTOPILOTS),
+        default="ardupilot",
+        help="every vehicle's personality: ardupilot (ArduCopter 4.5: GUIDED, RTL, LAND, "
+        "FS_GCS_*, C-cast parameters) or px4 (PX4 1.15: main/sub custom modes, AUTO.TAKEOFF "
+        "with MIS_TAKEOFF_ALT, OFFBOARD after > 2 Hz setpoints and COM_OF_LOSS_T/"
+        "COM_OBL_RC_ACT, NAV_DLL_ACT, bytewise PX4 parameters) (default %(default)s)",
+    )
+    p.add_argument(
+        "--autopilot-of",
+        type=_autopilot_of,
+        action="append",
+        default=None,
+        metavar="VEHICLES=NAME",
+        help="these vehicles' personality instead (repeatable, a later one wins; VEHICLES "
+        "as --link-spec's: 3, 1-4, 2,5-7, 1-based), e.g. --autopilot-of 3-4=px4 for a "
+        "mixed fleet",
+    )
     p.add_argument(
         "--base-port",
         type=int,
@@ -508,10 +561,11 @@ def build(args: argparse.Namespace) -> Sim:
         xy = layout_positions(args.count, args.layout, spread, args.min_separation, rng)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
+    autopilots = autopilots_of(args)
     schedule = _load_faults(args.faults)
     store, saved = _load_state(args.state_dir, args.count)
     keystore, keys, signing_source = _load_keys(args)
-    sysids = boot_sysids(system_ids(args.count), saved)
+    sysids = boot_sysids(system_ids(args.count), saved, autopilots)
     if args.gcs is not None and len(set(sysids)) != len(sysids):
         raise UsageError(
             f"--gcs tells vehicles apart by system id, but {SYSID_PARAM} saved in "
@@ -521,7 +575,7 @@ def build(args: argparse.Namespace) -> Sim:
     north = np.full(args.count, np.pi / 2.0)  # heading north, as a SITL copter boots
     world = World(frame, positions, north, rng=rng, gps=GpsNoise() if args.gps_noise else None)
     ltp = LocalTangentPlane(*args.home)
-    fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time())
+    fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time(), autopilots=autopilots)
     if store is not None:
         _restore(fleet, store, saved)
     for i, key in enumerate(keys):
@@ -642,12 +696,16 @@ def _load_keys(
     return keystore, keys, source
 
 
-def boot_sysids(default: list[int], saved: list[dict[str, float]]) -> list[int]:
-    """System ids at boot: a valid saved SYSID_THISMAV replaces vehicle i's default."""
+def boot_sysids(
+    default: list[int], saved: list[dict[str, float]], autopilots: list[int] | None = None
+) -> list[int]:
+    """System ids at boot: a valid saved SYSID_THISMAV (PX4: MAV_SYS_ID) replaces vehicle
+    i's default."""
     valid = PARAMS[PARAM_INDEX[SYSID_PARAM]].valid
     out = []
-    for d, values in zip(default, saved, strict=True):
-        v = values.get(SYSID_PARAM)
+    kinds = autopilots or [ARDUPILOT] * len(default)
+    for d, values, kind in zip(default, saved, kinds, strict=True):
+        v = values.get(PX4_SYSID_PARAM if kind == PX4 else SYSID_PARAM)
         out.append(round(v) if v is not None and valid(round(v)) else d)
     return out
 
@@ -686,6 +744,15 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
         f"seed {args.seed}, speedup {args.speedup:g}{kept}",
         flush=False,
     )
+    kinds = sim.fleet.states.autopilot.tolist()
+    if PX4 in kinds:
+        names = {v: k for k, v in AUTOPILOTS.items()}
+        parts = []
+        for kind in (ARDUPILOT, PX4):
+            rows = [i + 1 for i, k in enumerate(kinds) if k == kind]
+            if rows:
+                parts.append(f"{names[kind]} {_ranges(rows)}")
+        print(f"{PROG}: autopilots: {', '.join(parts)}")
     if sim.signing_source is not None:
         rows = [i + 1 for i, k in enumerate(sim.fleet.signing.keys) if k is not None]
         print(f"{PROG}: signing: vehicles {_ranges(rows)}, key from {sim.signing_source}")

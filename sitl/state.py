@@ -21,6 +21,10 @@ from sitl.modes import BOOT_MODE, LandedState, Target
 
 _ON_GROUND = int(LandedState.ON_GROUND)
 _IN_AIR = int(LandedState.IN_AIR)
+ARDUPILOT = 3
+"""MAV_AUTOPILOT_ARDUPILOTMEGA: the personality of a vehicle unless told otherwise."""
+PX4 = 12
+"""MAV_AUTOPILOT_PX4."""
 NO_FS_PRIORITY = 127
 """battery_fs_priority before any battery failsafe (INT8_MAX, as ArduPilot starts it)."""
 KEPT_BY_REBOOT = frozenset(
@@ -32,6 +36,7 @@ KEPT_BY_REBOOT = frozenset(
         "gps_lost",
         "prearm_fault",
         "prearm_texts",
+        "autopilot",
     }
 )
 """What :meth:`VehicleStates.reboot` leaves as it was."""
@@ -115,7 +120,38 @@ class VehicleStates:
     prearm_texts: list[tuple[str, ...]]
     """Per vehicle: the STATUSTEXTs of its ``refuse_arm`` faults (empty: none)."""
     params: dict[str, np.ndarray]
-    """Parameter name (:data:`sitl.paramtable.PARAMS`) -> (N,) values in its own unit."""
+    """Parameter name (:data:`sitl.paramtable.PARAMS`, and for PX4 vehicles
+    :data:`sitl.px4.PX4_PARAMS`) -> (N,) values in its own unit."""
+    autopilot: np.ndarray
+    """(N,) int16: the vehicle's personality as MAV_AUTOPILOT (3 ArduPilot, 12 PX4); fixed
+    at boot. A PX4 vehicle flies the same :attr:`mode` behaviours underneath, and its PX4
+    mode is :attr:`px4_mode` (:mod:`sitl.px4`)."""
+    armed_at: np.ndarray
+    """(N,) s: when the vehicle was last armed (-inf: never)."""
+    px4_mode: np.ndarray
+    """(N,) int64: PX4 vehicles: the flown PX4 custom_mode (main << 16 | sub << 24), what
+    HEARTBEAT reports (0 for ArduPilot vehicles)."""
+    px4_intended: np.ndarray
+    """(N,) int64: PX4 vehicles: the mode the user last asked for (PX4's user intention);
+    differs from :attr:`px4_mode` while a failsafe flies another one."""
+    px4_after_disarm: np.ndarray
+    """(N,) int64: PX4 vehicles: the mode a disarm returns to (UserModeIntention's
+    _nav_state_after_disarming: the last armable, non-take-off mode asked for)."""
+    px4_takeoff_amsl: np.ndarray
+    """(N,) m AMSL: PX4 vehicles: the altitude the pending AUTO.TAKEOFF climbs to (NaN:
+    MIS_TAKEOFF_ALT above home)."""
+    px4_sp_last: np.ndarray
+    """(N,) s: PX4 vehicles: when the last offboard setpoint arrived (-inf: never)."""
+    px4_sp_prev: np.ndarray
+    """(N,) s: PX4 vehicles: when the one before it arrived (-inf: never)."""
+    px4_offboard_fallback: np.ndarray
+    """(N,) bool: PX4 vehicles: left OFFBOARD for COM_OBL_RC_ACT's action while the user
+    still intends OFFBOARD (it returns when the setpoints do)."""
+    px4_failsafe_at: np.ndarray
+    """(N,) s: PX4 vehicles: a delayed failsafe action (COM_FAIL_ACT_T of Hold first) is
+    taken then (inf: none pending)."""
+    px4_failsafe_mode: np.ndarray
+    """(N,) int64: PX4 vehicles: the custom_mode the pending failsafe action switches to."""
 
     @classmethod
     def boot(
@@ -125,11 +161,15 @@ class VehicleStates:
         params: dict[str, np.ndarray],
         *,
         current_a: float,
+        autopilot: np.ndarray | None = None,
     ) -> VehicleStates:
         """The state at power-on of vehicles at ``position_enu`` ((N, 3) m, ENU; the origin
         and home), in the boot mode and disarmed, landed where ``on_ground`` ((N,) bool);
-        ``params`` their parameter values, ``current_a`` (A) what each draws idle."""
+        ``params`` their parameter values, ``current_a`` (A) what each draws idle,
+        ``autopilot`` each one's MAV_AUTOPILOT (default: all ArduPilot)."""
         n = len(position_enu)
+        if autopilot is None:
+            autopilot = np.full(n, ARDUPILOT, dtype=np.int16)
         return cls(
             mode=np.full(n, int(BOOT_MODE), dtype=np.int16),
             armed=np.zeros(n, dtype=bool),
@@ -163,6 +203,17 @@ class VehicleStates:
             prearm_fault=np.zeros(n, dtype=bool),
             prearm_texts=[()] * n,
             params=params,
+            autopilot=np.asarray(autopilot, dtype=np.int16).copy(),
+            armed_at=np.full(n, -np.inf),
+            px4_mode=np.zeros(n, dtype=np.int64),
+            px4_intended=np.zeros(n, dtype=np.int64),
+            px4_after_disarm=np.zeros(n, dtype=np.int64),
+            px4_takeoff_amsl=np.full(n, np.nan),
+            px4_sp_last=np.full(n, -np.inf),
+            px4_sp_prev=np.full(n, -np.inf),
+            px4_offboard_fallback=np.zeros(n, dtype=bool),
+            px4_failsafe_at=np.full(n, np.inf),
+            px4_failsafe_mode=np.zeros(n, dtype=np.int64),
         )
 
     def reboot(self, rows: np.ndarray, position_enu: np.ndarray, now: float) -> None:

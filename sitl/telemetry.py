@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import battery, dynamics, prearm
+from sitl import battery, dynamics, prearm, px4
 from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
 
 if TYPE_CHECKING:
@@ -304,12 +304,25 @@ class Telemetry:
                 M.MAV_STATE_ACTIVE,
             ),
         )
-        for i, b, m, st in zip(
-            rows.tolist(), base.tolist(), mode.tolist(), status.tolist(), strict=True
+        autopilot = vs.autopilot[rows]
+        theirs = autopilot == M.MAV_AUTOPILOT_PX4
+        if theirs.any():  # PX4 vehicles: PX4's flags, custom mode and status
+            b4, m4, s4 = px4.heartbeat_fields(vs, rows[theirs])
+            base = np.where(theirs, 0, base)
+            base[theirs] = b4
+            mode = mode.astype(np.int64)
+            mode[theirs] = m4
+            status = np.where(theirs, 0, status)
+            status[theirs] = s4
+        for i, b, m, st, ap in zip(
+            rows.tolist(),
+            base.tolist(),
+            mode.tolist(),
+            status.tolist(),
+            autopilot.tolist(),
+            strict=True,
         ):
-            self.mav[i].heartbeat_send(
-                M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_ARDUPILOTMEGA, b, m, st, 3
-            )
+            self.mav[i].heartbeat_send(M.MAV_TYPE_QUADROTOR, ap, b, m, st, 3)
 
     def _sys_status(self, rows: np.ndarray, now: float) -> None:
         """As ArduPilot: MAV_SYS_STATUS_PREARM_CHECK is present and enabled on every vehicle
@@ -524,11 +537,13 @@ class Telemetry:
             )
 
     def _autopilot_version(self, rows: np.ndarray, now: float) -> None:
+        autopilot = self.states.autopilot
         for i in rows.tolist():
             uid = (0x5357 << 48) | i  # unique per simulated vehicle
+            theirs = autopilot[i] == M.MAV_AUTOPILOT_PX4
             self.mav[i].autopilot_version_send(
-                CAPABILITIES,
-                FLIGHT_SW_VERSION,
+                px4.CAPABILITIES if theirs else CAPABILITIES,
+                px4.FLIGHT_SW_VERSION if theirs else FLIGHT_SW_VERSION,
                 0,
                 0,
                 0,

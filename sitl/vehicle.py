@@ -41,7 +41,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl import battery, guided, paramtable, prearm, signing
+from sitl import battery, guided, paramtable, prearm, px4, signing
 from sitl.geodesy import LocalTangentPlane
 from sitl.guided import GuidedTargets
 from sitl.modes import MODES, Behaviour, LandedState, Mode, RtlPhase, Target
@@ -49,7 +49,7 @@ from sitl.modes import mode_from_number as _mode_from_number
 from sitl.params import Gains, Limits
 from sitl.paramtable import CASCADE_PARAMS, PARAM_LOOKUP, PARAMS
 from sitl.signing import Signing, Verdict
-from sitl.state import VehicleStates
+from sitl.state import ARDUPILOT, VehicleStates
 from sitl.telemetry import Telemetry
 from sitl.world import Motors, World
 
@@ -178,6 +178,7 @@ class Fleet:
         *,
         unix_epoch_s: float = 0.0,
         tick_s: float = 0.01,
+        autopilots: Sequence[int] | None = None,
     ) -> None:
         n = world.n
         if len(sysids) != n:
@@ -208,11 +209,21 @@ class Fleet:
         """Called (row, key or None) when a SETUP_SIGNING changed a vehicle's key (the
         --state-dir key store listens here)."""
 
+        autopilot = np.full(n, ARDUPILOT, dtype=np.int16)
+        if autopilots is not None:
+            if len(autopilots) != n:
+                raise ValueError(f"{len(autopilots)} autopilots for {n} vehicles")
+            autopilot[:] = autopilots
+        px4_rows = px4.is_px4(autopilot)
+        values = paramtable.defaults(world.frame, sysids)
+        if px4_rows.any():
+            px4.add_defaults(values, world.frame, self.sysids, px4_rows)
         self.states = VehicleStates.boot(
             world.position_enu,
             world.on_ground,
-            paramtable.defaults(world.frame, sysids),
+            values,
             current_a=battery.AVIONICS_CURRENT_A,
+            autopilot=autopilot,
         )
         """Every vehicle's autopilot state (mode, arming, targets, timers, battery, parameters)."""
         self._failsafe_slot = self._check_slot(world.time_s)
@@ -282,9 +293,36 @@ class Fleet:
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_request_capabilities,
         }
         self._thrust_coefficient = world.frame.rotors.thrust_coefficient
+        # The personality seam: a PX4 vehicle's messages and commands go to its own tables
+        # (sitl.px4), everything else is this class's ArduPilot Copter behaviour.
+        self.px4: px4.Px4 | None = None
+        """The PX4 personality of the PX4 vehicles (None: there are none)."""
+        self.disarm_on_touchdown = ~px4_rows
+        """(N,) bool: a landing disarms at touchdown (ArduPilot); PX4 lands, then its
+        COM_DISARM_LAND auto-disarm does it."""
+        self._row_handlers = [self._handlers] * n
+        self._row_commands = [self._commands] * n
+        if px4_rows.any():
+            for i in np.flatnonzero(px4_rows).tolist():
+                self._apply_cascade_params(i)
+            self.px4 = px4.Px4(self, px4_rows)
+            for i in np.flatnonzero(px4_rows).tolist():
+                self._row_handlers[i] = self.px4.handlers
+                self._row_commands[i] = self.px4.commands
+        self._px4_row = px4_rows.tolist()
         self.telemetry = Telemetry(
             self.states, world, ltp, self.mav, tick_s=tick_s, unix_epoch_s=unix_epoch_s
         )
+
+    @property
+    def message_handlers(self) -> dict[int, Callable]:
+        """ArduPilot's message handlers (message id -> handler), the base of a personality's."""
+        return self._handlers
+
+    @property
+    def command_handlers(self) -> dict[int, Callable[[int, VehicleCommand], int]]:
+        """ArduPilot's command handlers (MAV_CMD -> handler returning a MAV_RESULT)."""
+        return self._commands
 
     # ---- derived state ---------------------------------------------------------------------
     @property
@@ -333,7 +371,7 @@ class Fleet:
         if comp is not None and comp != 0 and comp != AUTOPILOT_COMPONENT:
             self.counters["rx_misaddressed"][i] += 1
             return False
-        handler = self._handlers.get(msg.get_msgId())
+        handler = self._row_handlers[i].get(msg.get_msgId())
         if handler is None:
             self.counters["rx_unhandled"][i] += 1
             return False
@@ -344,6 +382,8 @@ class Fleet:
     def heartbeat_from(self, source_system: int, rows: np.ndarray | None = None) -> None:
         """A HEARTBEAT from ``source_system`` reached ``rows`` (all vehicles if None)."""
         mine = self.states.params["SYSID_MYGCS"] == source_system
+        if self.px4 is not None:
+            mine |= self.px4.rows  # PX4 counts any ground station's heartbeat
         if rows is not None:
             sel = np.zeros(self.n, dtype=bool)
             sel[rows] = True
@@ -446,7 +486,7 @@ class Fleet:
         self._run_command(i, c)
 
     def _run_command(self, i: int, c: VehicleCommand) -> None:
-        handler = self._commands.get(c.command)
+        handler = self._row_commands[i].get(c.command)
         result = UNSUPPORTED if handler is None else handler(i, c)
         self.ack(i, c.command, result, c.source)
         while self._after_ack:
@@ -467,7 +507,7 @@ class Fleet:
             return self.disarm(i, force=c.param2 == FORCE_DISARM)
         return UNSUPPORTED
 
-    def arm(self, i: int, *, force: bool = False) -> int:
+    def arm(self, i: int, *, force: bool = False, text: str = "Arming motors") -> int:
         """Arm vehicle i as ArduPilot would: the mode must allow it and, if it needs one, a
         fix; then the pre-arm checks (:func:`sitl.prearm.failures`), which ``force`` (param2
         2989) skips. Every failing check sends its STATUSTEXT before the FAILED ack."""
@@ -502,7 +542,7 @@ class Fleet:
             self.world.motors[i] = _M_ACTIVE
             vs.landed_state[i] = _IN_AIR
             self._enter(i, Mode(int(vs.mode[i])))
-        self.text(i, SEVERITY_INFO, "Arming motors")
+        self.text(i, SEVERITY_INFO, text)
         return ACCEPTED
 
     def disarm(self, i: int, *, force: bool = False) -> int:
@@ -514,7 +554,11 @@ class Fleet:
         self._disarm(i)
         return ACCEPTED
 
-    def _disarm(self, i: int) -> None:
+    def disarm_now(self, i: int, text: str) -> None:
+        """Disarm vehicle i at once, wherever it is, saying ``text``."""
+        self._disarm(i, text)
+
+    def _disarm(self, i: int, text: str = "Disarming motors") -> None:
         vs = self.states
         vs.armed[i] = False
         self.world.motors[i] = _M_OFF
@@ -522,7 +566,9 @@ class Fleet:
         vs.target[i] = _T_HOLD
         vs.yaw_rate[i] = 0.0
         vs.epoch[i] += 1
-        self.text(i, SEVERITY_INFO, "Disarming motors")
+        self.text(i, SEVERITY_INFO, text)
+        if self._px4_row[i]:
+            self.px4.disarmed(i)
 
     def _cmd_takeoff(self, i: int, c: VehicleCommand) -> int:
         if c.frame is not None and c.frame not in (
@@ -599,7 +645,27 @@ class Fleet:
             vs.speed_override[i] = np.nan
             self._apply_cascade_params(i)
         self._enter(i, mode, land_pause_s=land_pause_s)
+        if self._px4_row[i]:
+            self.px4.behaviour_changed(i, mode)
         return True
+
+    def enter(self, i: int, mode: Mode) -> None:
+        """Start behaviour ``mode`` afresh for vehicle i from where it is (a personality's
+        mode change between two modes of the same behaviour)."""
+        self.states.epoch[i] += 1
+        self._enter(i, mode)
+
+    def launch(self, i: int) -> None:
+        """Vehicle i, armed on the ground, spins up and holds where it is, airborne for the
+        guided targets (PX4 OFFBOARD lifts off on a setpoint; no NAV_TAKEOFF)."""
+        vs = self.states
+        if not vs.armed[i] or vs.landed_state[i] != _ON_GROUND:
+            return
+        self._hold(np.array([i]))
+        vs.takeoff_z[i] = self.world.position_enu[i, 2]
+        vs.takeoff_time[i] = self.now
+        vs.landed_state[i] = _TAKEOFF
+        self.world.motors[i] = _M_ACTIVE
 
     def _enter(self, i: int, mode: Mode, *, land_pause_s: float = 0.0) -> None:
         """Initialise mode ``mode`` for vehicle i (its setpoints) from where it is now."""
@@ -760,7 +826,10 @@ class Fleet:
     def set_param(self, i: int, name: str, value: float) -> bool:
         """Make ``value`` vehicle i's parameter ``name`` (or a 4.7 alias) as PARAM_SET does:
         integer types rounded, checked against the parameter's range, cascade gains and
-        limits applied. False (nothing changes) for an unknown name or a refused value."""
+        limits applied. False (nothing changes) for an unknown name or a refused value.
+        A PX4 vehicle has PX4's table (:meth:`sitl.px4.Px4.set_param`)."""
+        if self._px4_row[i]:
+            return self.px4.set_param(i, name, value)
         k = PARAM_LOOKUP.get(name)
         value = None if k is None else paramtable.coerce(k, value)
         if value is None:
@@ -770,6 +839,13 @@ class Fleet:
         if p.name in CASCADE_PARAMS:
             self._apply_cascade_params(i)
         return True
+
+    def set_underneath(self, i: int, name: str, value: float) -> None:
+        """Set ArduPilot parameter column ``name`` of vehicle i without a range check (a
+        personality's twin of its own parameter), applied to the cascade if it is a gain."""
+        self.states.params[name][i] = value
+        if name in CASCADE_PARAMS:
+            self._apply_cascade_params(i)
 
     def _apply_cascade_params(self, i: int) -> None:
         """Vehicle i's cascade gains, tilt and speed limits from its parameters."""
@@ -807,6 +883,8 @@ class Fleet:
             self._tick_descents(now, flying, landing)
             self._tick_touchdown(now, landing)
             self._tick_auto_disarm(now)
+        if self.px4 is not None:
+            self.px4.tick(now)
         if self._failsafe_check_due(now):
             self._tick_failsafe(now)
         if self.signing.active:
@@ -892,6 +970,7 @@ class Fleet:
         # LAND (and RTL's descent) disarm at once on touchdown; an armed landed vehicle
         # in LAND disarms too.
         disarm = (down | (vs.armed & world.landed & ~vs.flying())) & landing
+        disarm &= self.disarm_on_touchdown
         for i in np.flatnonzero(disarm):
             self._disarm(int(i))
         rest = down & ~disarm
@@ -1045,6 +1124,8 @@ class Fleet:
         epoch = int(vs.epoch[i])
         vs.reboot(np.array([i]), world.position_enu[i : i + 1], self.now)
         vs.epoch[i] = epoch + 1  # what was queued before is dropped
+        if self._px4_row[i]:
+            self.px4.boot(np.array([i]))
         self._apply_cascade_params(i)
         self.telemetry.reset_streams(i)
 
