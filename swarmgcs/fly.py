@@ -24,6 +24,7 @@ from swarmgcs import mission as mission_mod
 from swarmgcs.clock import MissionClock, SimulatorClock
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids
+from swarmgcs.link.forward import add_out_argument, parse_outs, start_forwarding
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.signatures import load_key
@@ -66,6 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="MAVLink 2 signing key file (swarmgcs keygen); overrides [swarm] signing_key",
     )
+    add_out_argument(parser)
     parser.add_argument("--log-dir", type=Path, default=Path("flights"), help="where logs go")
     parser.add_argument("--no-report", action="store_true", help="skip the figures at the end")
     parser.add_argument(
@@ -224,6 +226,7 @@ async def _fly(args: argparse.Namespace) -> int:
         raise FlyError(f"--speedup must be greater than 0, not {speedup:g}")
     key_path = args.signing_key or m.swarm.signing_key_path(Path(args.mission).parent)
     key = load_key(key_path) if key_path is not None else None
+    parse_outs(args.out)  # a malformed --out is refused before anything starts
     if urls:
         parse_urls(urls)  # refuse a malformed connection string before anything starts
     else:
@@ -396,6 +399,7 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
         print(f"{PROG}: {plan.note}")
     interrupted = False
     async with gcs:
+        forward = await start_forwarding(gcs, args.out)  # None without --out
         ids = await _wait_ready(gcs, expected, m.swarm.min_vehicles)
         if not ids:
             raise FlyError(f"no vehicle answered on {urls}")
@@ -442,6 +446,9 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
             if sitl is not None and sitl.truth_log is not None and sitl.truth_log.exists():
                 _add_truth(summary, sitl.truth_log, sitl.vehicle_ids)
             summary["signing"] = _signing_summary(gcs, key is not None)
+            if forward is not None:
+                summary["forward"] = forward.stats()
+                print(f"{PROG}: {forward.describe()}")
         finally:
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)

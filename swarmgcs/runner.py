@@ -968,6 +968,24 @@ class Runner:
     def _on_link_event(self, ev: LinkEvent) -> None:
         if ev.kind is EventKind.SIGNING_REJECTED:
             self._rejected[ev.sysid] = ev.detail
+        elif ev.kind is EventKind.OUTSIDE_COMMAND:  # another ground station (fly --out)
+            self._outside_command(ev.sysid, ev.detail)
+
+    def _outside_command(self, sysid: int, detail: str) -> None:
+        """Another ground station changed a vehicle's mode or disarmed it (``fly --out``):
+        the vehicle leaves the mission (its setpoints stop, the others are re-assigned), so
+        the two ground stations never fight over it; named in the summary's ``dropped``."""
+        if sysid not in self._ids_set or sysid in self.landed_ids:
+            self.emit("outside_command", f"vehicle {sysid}: {detail}", sysids=[sysid])
+            return
+        self.dropped[sysid] = f"commanded from outside: {detail}"
+        self.landed_ids.add(sysid)
+        self.gcs.stop_setpoints([sysid])
+        self.emit(
+            "outside_command",
+            f"vehicle {sysid}: {detail}: taken out of the mission, the others fly on",
+            sysids=[sysid],
+        )
 
     def relay_statustext(self) -> None:
         """The vehicles' warnings and errors (STATUSTEXT, WARNING or worse) since the last

@@ -306,6 +306,7 @@ _LINK_TEXT = {
     "origin": (1, "mission origin from vehicle {ids}"),
     "rerouted": (1, "vehicles {ids} heard on another link"),
     "signing_rejected": (3, "frames as {ids} dropped by the signing check (no or wrong key)"),
+    "outside_command": (2, "vehicles {ids} commanded from outside"),
 }
 
 
@@ -374,7 +375,7 @@ class EventFeed:
             for kind, evs in by_kind.items():
                 level, fmt = _LINK_TEXT.get(kind, (0, kind + " {ids}"))
                 text = fmt.format(ids=compact_ids(e.sysid for e in evs))
-                if kind == "origin" and evs[-1].detail:
+                if kind in ("origin", "outside_command") and evs[-1].detail:
                     text += f": {evs[-1].detail}"
                 out.append((to_mission(evs[0].time), level, "link", text))
         texts = _new_items(gcs.statustext, self._last_status)

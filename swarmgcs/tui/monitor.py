@@ -19,6 +19,7 @@ import asyncio
 import sys
 from pathlib import Path
 
+from swarmgcs.link.forward import add_out_argument, parse_outs, start_forwarding
 from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.signatures import load_key
 from swarmgcs.link.urls import parse_urls
@@ -40,11 +41,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing-key", type=Path, default=None, metavar="FILE",
                         help="MAVLink 2 signing key file: sign commands, drop unsigned or "
                         "wrongly signed frames (counted per vehicle)")
+    add_out_argument(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
         parse_urls(args.connect)
+        parse_outs(args.out)
         origin = None
         if args.origin:
             lat, lon, alt = (float(x) for x in args.origin.split(","))
@@ -54,18 +57,27 @@ def run(args: argparse.Namespace) -> int:
         print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
     return asyncio.run(
-        monitor(args.connect, origin=origin, system_id=args.system_id, signing_key=key)
-    )
+        monitor(
+            args.connect, origin=origin, system_id=args.system_id, signing_key=key,
+            outs=args.out,
+        )
+    )  # fmt: skip
 
 
 async def monitor(urls: str, *, origin=None, system_id: int = 255, headless: bool = False,
-                  size: tuple[int, int] | None = None, signing_key: bytes | None = None) -> int:
+                  size: tuple[int, int] | None = None, signing_key: bytes | None = None,
+                  outs: list[str] | None = None) -> int:
     from .app import SwarmApp
     from .model import LiveSource
 
     async with GroundStation(
         urls, origin=origin, system_id=system_id, signing_key=signing_key
     ) as gcs:
+        try:
+            forward = await start_forwarding(gcs, outs or [])
+        except ValueError as exc:
+            print(f"{PROG}: {exc}", file=sys.stderr)
+            return 2
         source = LiveSource(gcs)
         commands = LinkCommands(gcs, on_event=source.feed.push_runner, clock=source.now)
         app = SwarmApp(source, commands, allowed=commands.allowed)
@@ -77,6 +89,8 @@ async def monitor(urls: str, *, origin=None, system_id: int = 255, headless: boo
                 commands.close()
         armed = int(gcs.table.armed.sum())
         print(f"{PROG}: watched {len(gcs.table)} vehicles; {armed} armed at the end")
+        if forward is not None:
+            print(f"{PROG}: {forward.describe()}")
     return 0
 
 
