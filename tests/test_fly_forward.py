@@ -89,7 +89,8 @@ class Watcher(threading.Thread):
                     and self.alt.get(4, 99.0) < 0.3
                 ):
                     self.alt_when_4_down = dict(self.alt)
-            if kind == "COMMAND_ACK" and sysid == 4 and m.command == mavutil.mavlink.MAV_CMD_NAV_LAND:
+            land = mavutil.mavlink.MAV_CMD_NAV_LAND
+            if kind == "COMMAND_ACK" and sysid == 4 and m.command == land:
                 self.ack = m.result
 
     def rate(self, kind: str, sysid: int, t0: float, t1: float) -> float:
