@@ -226,7 +226,8 @@ async def _fly(args: argparse.Namespace) -> int:
         raise FlyError(f"--speedup must be greater than 0, not {speedup:g}")
     key_path = args.signing_key or m.swarm.signing_key_path(Path(args.mission).parent)
     key = load_key(key_path) if key_path is not None else None
-    parse_outs(args.out)  # a malformed --out is refused before anything starts
+    if args.out:
+        parse_outs(args.out)  # a malformed --out is refused before anything starts
     if urls:
         parse_urls(urls)  # refuse a malformed connection string before anything starts
     else:

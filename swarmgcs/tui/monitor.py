@@ -47,7 +47,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     try:
         parse_urls(args.connect)
-        parse_outs(args.out)
+        if args.out:
+            parse_outs(args.out)
         origin = None
         if args.origin:
             lat, lon, alt = (float(x) for x in args.origin.split(","))
