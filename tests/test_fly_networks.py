@@ -126,6 +126,6 @@ def test_260_vehicles_on_two_networks_fly_a_ring_and_land(tmp_path):
     )
     assert truth.min_m >= 2.5, truth
     assert summary["true_min_separation_m"] == pytest.approx(truth.min_m, abs=1e-3)
-    # the flight record names the same vehicles (258 left out before take-off)
+    # the flight record names the same vehicles (258 too: it was ready, then left out)
     record = json.loads((flight / "record.json").read_text())
-    assert record["vehicle_ids"] == list(range(1, 251)) + [257] + list(range(259, 267))
+    assert record["vehicle_ids"] == list(range(1, 251)) + list(range(257, 267))

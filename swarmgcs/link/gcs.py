@@ -51,7 +51,14 @@ from .fleet import FleetOperations
 from .modes import Autopilot, FlightMode, ModeIntent
 from .setpoints import SetpointStreamer
 from .state import DECODERS, VehicleState, VehicleTable, decode_global_position_int
-from .transports import Connection, Peer, open_connection
+from .transports import (
+    SOCKET_BUFFER_BYTES,
+    Connection,
+    Peer,
+    UdpConnection,
+    open_connection,
+    receive_buffer_bytes,
+)
 from .urls import ConnectionURL, Scheme, parse_urls
 
 __all__ = ["EventKind", "GroundStation", "LinkEvent"]
@@ -190,6 +197,8 @@ class GroundStation:
         self._tasks: set[asyncio.Task[Any]] = set()
         self._stream_tasks: dict[int, asyncio.Task[Any]] = {}
         self._closing = False
+        self._receive_buffer = SOCKET_BUFFER_BYTES
+        """SO_RCVBUF each UDP connection asks for (set at entry from how many there are)."""
         self.dispatch: dict[int, Handler] = {
             **{msgid: partial(decode, self.table) for msgid, decode in DECODERS.items()},
             mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._on_global_position_int,
@@ -207,6 +216,8 @@ class GroundStation:
         self._tg = asyncio.TaskGroup()
         await self._tg.__aenter__()
         try:
+            udp = sum(u.scheme in (Scheme.UDPIN, Scheme.UDPOUT) for _, u in self.urls)
+            self._receive_buffer = receive_buffer_bytes(udp)
             for net, url in self.urls:
                 await self.add_connection(url, net)
             self._spawn(self._heartbeat_loop())
@@ -255,6 +266,8 @@ class GroundStation:
         out = []
         for u in urls:
             conn = open_connection(u, self._codec_of(network), self._on_messages)
+            if isinstance(conn, UdpConnection):  # a share of the receive budget
+                conn.receive_buffer = self._receive_buffer
             out.append(await self.attach(conn, network))
             for peer in conn.peers.values():  # udpout, tcp, serial: say hello now
                 self._send_heartbeat(peer)

@@ -37,7 +37,26 @@ Sink = Callable[["Peer", list[MAVLinkMessage]], None]
 """Called with the peer and the messages of each datagram or stream chunk."""
 
 SOCKET_BUFFER_BYTES = 4 << 20
-"""Requested SO_RCVBUF / SO_SNDBUF (the kernel caps it at net.core.rmem_max/wmem_max)."""
+"""Requested SO_RCVBUF / SO_SNDBUF of one socket (the kernel caps it at
+net.core.rmem_max/wmem_max, and doubles it for its own accounting)."""
+RECEIVE_BUDGET_BYTES = 2 << 20
+"""Requested SO_RCVBUF of all UDP sockets of a ground station together, shared equally
+(:func:`receive_buffer_bytes`). A ground station that cannot keep up (its CPU taken) must
+lose datagrams, as over a radio, not queue them: with a 4 MB buffer on each of 260
+vehicle sockets the kernel held a minute of telemetry, and every ACK and position was
+read a minute late (measured: NAV_TAKEOFF ACKs 60-80 s after the command, the take-off
+failed). The kernel counts about 840 bytes for each small datagram, so 2 MB over 260
+sockets (8 KB each, 16 KB counted) holds about 19 datagrams a vehicle, about 1.5 s of its
+telemetry; one socket for everything still gets the whole 2 MB."""
+MIN_RECEIVE_BUFFER_BYTES = 8 << 10
+"""The least SO_RCVBUF requested for one UDP socket (about 19 small datagrams)."""
+
+
+def receive_buffer_bytes(udp_sockets: int) -> int:
+    """SO_RCVBUF to request for each of ``udp_sockets`` UDP sockets: an equal share of
+    :data:`RECEIVE_BUDGET_BYTES`, at least :data:`MIN_RECEIVE_BUFFER_BYTES`."""
+    share = RECEIVE_BUDGET_BYTES // max(1, udp_sockets)
+    return max(MIN_RECEIVE_BUFFER_BYTES, min(SOCKET_BUFFER_BYTES, share))
 
 
 class Peer:
@@ -136,12 +155,12 @@ class Connection:
         return f"{type(self).__name__}({self.url})"
 
 
-def _tune_socket(sock: socket.socket | None) -> None:
+def _tune_socket(sock: socket.socket | None, receive_bytes: int = SOCKET_BUFFER_BYTES) -> None:
     if sock is None:
         return
-    for opt in (socket.SO_RCVBUF, socket.SO_SNDBUF):
+    for opt, size in ((socket.SO_RCVBUF, receive_bytes), (socket.SO_SNDBUF, SOCKET_BUFFER_BYTES)):
         with contextlib.suppress(OSError):
-            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKET_BUFFER_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, opt, size)
 
 
 class UdpConnection(Connection, asyncio.DatagramProtocol):
@@ -151,6 +170,8 @@ class UdpConnection(Connection, asyncio.DatagramProtocol):
         super().__init__(url, codec, sink)
         self._transport: asyncio.DatagramTransport | None = None
         self._fixed_peer: Peer | None = None
+        self.receive_buffer = SOCKET_BUFFER_BYTES
+        """SO_RCVBUF requested at open (the ground station shares its budget out)."""
 
     async def open(self) -> None:
         loop = asyncio.get_running_loop()
@@ -167,7 +188,7 @@ class UdpConnection(Connection, asyncio.DatagramProtocol):
         except OSError as exc:
             raise LinkError(f"{self.url}: cannot open UDP socket: {exc.strerror or exc}") from exc
         self._transport = transport  # type: ignore[assignment]
-        _tune_socket(transport.get_extra_info("socket"))
+        _tune_socket(transport.get_extra_info("socket"), self.receive_buffer)
         if self.url.scheme is Scheme.UDPOUT:
             self._fixed_peer = Peer(self, None)
             self.peers[(self.url.host, self.url.port)] = self._fixed_peer
