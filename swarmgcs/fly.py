@@ -111,6 +111,7 @@ class EmbeddedSitl:
         truth_log: Path | None = None,
         signing_key: Path | None = None,
         faults: Path | None = None,
+        state_dir: Path | None = None,
     ) -> None:
         s = m.sitl
         self.mission_faults = s.fault
@@ -140,6 +141,7 @@ class EmbeddedSitl:
             "--airframe",
             s.airframe,
             *s.link.argv(),
+            *s.autopilot_argv(),
         ]
         for g in s.glitch:
             self.argv += ["--gps-glitch", g.spec()]
@@ -151,6 +153,12 @@ class EmbeddedSitl:
             self.argv += ["--truth-log", str(truth_log)]
         if signing_key is not None:  # every vehicle starts with the ground station's key
             self.argv += ["--signing-key", str(signing_key)]
+        self.state_dir = state_dir
+        """The simulator's --state-dir: every parameter a vehicle accepted (PARAM_SET), as it
+        holds it, in DIR/vehicle-<i>.json (what the failsafe set-up really left on board);
+        None: not kept."""
+        if state_dir is not None:
+            self.argv += ["--state-dir", str(state_dir)]
         self.faults = faults if s.fault else None
         """Where the mission's [[sitl.fault]] go as the simulator's --faults file (written at
         start); None without faults."""
@@ -190,7 +198,10 @@ class EmbeddedSitl:
             self.faults.write_text("".join(f.toml() for f in self.mission_faults))
         with open(log_path, "w") as out:
             self.proc = subprocess.Popen(
-                self.argv, stdout=out, stderr=subprocess.STDOUT, text=True,
+                self.argv,
+                stdout=out,
+                stderr=subprocess.STDOUT,
+                text=True,
                 start_new_session=True,  # the operator's Ctrl-C goes to us, not to the simulator
                 preexec_fn=_die_with_parent,
             )
@@ -244,6 +255,7 @@ async def _fly(args: argparse.Namespace) -> int:
             truth_log=log_dir / "truth.csv",
             signing_key=key_path,
             faults=log_dir / "faults.toml",
+            state_dir=None if (log_dir / "sitl-state").exists() else log_dir / "sitl-state",
         )
         print(
             f"{PROG}: starting the embedded SITL: {sitl.count} vehicles on UDP "

@@ -200,6 +200,45 @@ def _check_faults(doc: Document, faults: tuple[SitlFault, ...]) -> None:
             raise doc.error(f"{where}.kind", "a battery fault takes one of drop_v or drain")
 
 
+AUTOPILOTS = ("ardupilot", "px4")
+"""The simulator's personalities ([sitl] autopilot, and a list key of each name)."""
+
+
+def _ranges(ids: list[int]) -> str:
+    """Sorted vehicle numbers as the simulator's VEHICLES: 1-4,7,9-10."""
+    parts: list[str] = []
+    start = prev = ids[0]
+    for v in [*ids[1:], None]:
+        if v is not None and v == prev + 1:
+            prev = v
+            continue
+        parts.append(str(start) if start == prev else f"{start}-{prev}")
+        if v is not None:
+            start = prev = v
+    return ",".join(parts)
+
+
+def _check_autopilots(doc: Document, s: Sitl) -> None:
+    named: dict[int, str] = {}
+    for name in AUTOPILOTS:
+        ids = getattr(s, name)
+        for k, v in enumerate(ids):
+            where = f"sitl.{name}[{k}]"
+            if not 1 <= v <= s.count:
+                raise doc.error(where, f"vehicle {v} is not one of 1..{s.count} ([sitl] count)")
+            if v in named:
+                other = named[v]
+                why = "twice" if other == name else f"in both sitl.{other} and sitl.{name}"
+                raise doc.error(where, f"vehicle {v} is named {why}")
+            named[v] = name
+        if ids and name == s.autopilot:
+            raise doc.error(
+                f"sitl.{name}",
+                f"every vehicle is already {name} (sitl.autopilot = '{s.autopilot}'); "
+                "list the vehicles of the other personality",
+            )
+
+
 @dataclass(frozen=True)
 class Sitl:
     count: int = field(default=20, metadata={"min": 1, "max": 5000})
@@ -230,6 +269,31 @@ class Sitl:
     """Airframe name (sitl/airframes) or path to an airframe TOML file."""
     base_port: int = field(default=14541, metadata={"min": 1024, "max": 65000})
     """UDP port of vehicle 1; vehicle i listens on base_port + i - 1."""
+    autopilot: str = field(default="ardupilot", metadata={"choices": AUTOPILOTS})
+    """The simulator's personality of every vehicle not named below: ArduPilot Copter or
+    PX4 (`python -m sitl --autopilot`)."""
+    px4: tuple[int, ...] = ()
+    """Vehicle numbers (1..count) simulated as PX4 whatever `autopilot` says (a mixed
+    fleet; `python -m sitl --autopilot-of VEHICLES=px4`)."""
+    ardupilot: tuple[int, ...] = ()
+    """Vehicle numbers simulated as ArduPilot whatever `autopilot` says."""
+
+    def autopilots(self) -> list[str]:
+        """Each vehicle's personality, vehicle 1 first."""
+        out = [self.autopilot] * self.count
+        for name in AUTOPILOTS:
+            for v in getattr(self, name):
+                out[v - 1] = name
+        return out
+
+    def autopilot_argv(self) -> list[str]:
+        """The `python -m sitl` options for the personalities (none: all ArduPilot)."""
+        out = [] if self.autopilot == "ardupilot" else ["--autopilot", self.autopilot]
+        for name in AUTOPILOTS:
+            ids = sorted(getattr(self, name))
+            if ids:
+                out += ["--autopilot-of", f"{_ranges(ids)}={name}"]
+        return out
 
 
 @dataclass(frozen=True)
@@ -439,6 +503,7 @@ def load(path: str | Path) -> Mission:
         sections[key] = build(doc, cls, table, key)
     stages = _stages(doc, data.get("stage"))
     _check_faults(doc, sections["sitl"].fault)
+    _check_autopilots(doc, sections["sitl"])
     try:
         sections["control"].law_params()
     except LawError as exc:

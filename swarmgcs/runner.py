@@ -42,6 +42,8 @@ from swarmgcs.link.modes import ModeIntent
 from swarmgcs.link.state import PositionGate
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
 
+_REFUSED_FOR_NOW = frozenset({MavResult.FAILED, MavResult.TEMPORARILY_REJECTED})
+"""A refusal that may clear (ArduPilot says FAILED where PX4 says TEMPORARILY_REJECTED)."""
 PREDICT_MAX_S = 1.0
 """s: the longest a neighbour's last report is advanced by its velocity for the law."""
 COMPLETED_WITH_LOSSES = "completed with losses"
@@ -187,6 +189,8 @@ class Runner:
         self.realtime = RealTimeMeter(self.clock) if sim else None  # type: ignore[arg-type]
         """The simulator's real-time factor, when mission time follows a simulator."""
         self._slow_sim = False
+        self.failsafe_params: dict[int, dict[str, float | int]] = {}
+        """Vehicle id -> the failsafe parameters set before arming, as the vehicle echoed them."""
         self.lost_log: dict[int, dict[str, Any]] = {}
         """Vehicle id -> when (mission s) and where (lat, lon, alt m AMSL, ENU) it was last
         heard before it was first found lost, and whether it was heard again."""
@@ -408,7 +412,17 @@ class Runner:
             "stages": [r.as_dict() for r in self.results],
             "dropped": {str(s): why for s, why in sorted(self.dropped.items())},
             "lost": {str(s): entry for s, entry in sorted(self.lost_log.items())},
+            "autopilots": self._autopilot_counts(),
+            "failsafe_params": {str(s): p for s, p in sorted(self.failsafe_params.items())},
         }
+
+    def _autopilot_counts(self) -> dict[str, int]:
+        """Family label -> how many of the mission's vehicles are of it."""
+        out: dict[str, int] = {}
+        for s in self.sysids:
+            label = self.gcs.autopilot(s).label
+            out[label] = out.get(label, 0) + 1
+        return out
 
     def _record_aborted_stage(self, why: str) -> None:
         """The stage the mission ended in stays in the summary: not completed, and why."""
@@ -501,10 +515,18 @@ class Runner:
         fleet = self.gcs.fleet
         ids = list(self.sysids)
         await self._set_gcs_failsafe(ids)
-        ids = await self._fly_on_without(
-            await fleet.set_mode(ModeIntent.GUIDED, ids, check=False), "GUIDED"
-        )
-        self.emit("guided", f"{len(ids)} vehicles in GUIDED")
+        modes = await fleet.set_takeoff_mode(ids, check=False)
+        by_mode = self._by_mode(modes)
+        label = "/".join(by_mode) or "GUIDED"
+        ids = await self._fly_on_without(modes, label)
+        if len(by_mode) > 1:
+            self.emit(
+                "guided",
+                f"{len(ids)} vehicles in their take-off modes: "
+                + ", ".join(f"{m} {compact_ids(v)}" for m, v in by_mode.items()),
+            )
+        else:
+            self.emit("guided", f"{len(ids)} vehicles in {label}")
         ids = await self._fly_on_without(await self._arm(ids), "arming")
         self.emit("armed", f"{len(ids)} vehicles armed")
         ids = await self._fly_on_without(await self._take_off(ids, stage.altitude), "take-off")
@@ -526,9 +548,35 @@ class Runner:
             self._progress()
             await self._next_tick(pacer, started)
         res.settle_s = round(self.now() - climb_start, 2)
-        res.duration_s = self.now() - start
         self.hold_all()
+        await self._guided_after_climb()
+        res.duration_s = self.now() - start
         return res
+
+    @staticmethod
+    def _by_mode(res: FleetResult) -> dict[str, list[int]]:
+        """Mode label -> the vehicles a fleet's set_mode put in it."""
+        out: dict[str, list[int]] = {}
+        for s, mode in sorted(res.returned.items()):
+            out.setdefault(getattr(mode, "label", str(mode)), []).append(s)
+        return out
+
+    async def _guided_after_climb(self) -> None:
+        """Vehicles whose family takes off outside its guided mode (PX4: NAV_TAKEOFF into
+        AUTO.TAKEOFF, then Hold) are put in it now, with its pre-roll (a hold streamed
+        faster than 2 Hz first: PX4 refuses OFFBOARD without it)."""
+        later = [
+            s
+            for s, keep in zip(self.sysids, self.in_mission().tolist(), strict=True)
+            if keep and self.gcs.family(s).guided_after_takeoff
+        ]
+        if not later:
+            return
+        res = await self.gcs.fleet.set_mode(ModeIntent.GUIDED, later, check=False)
+        label = "/".join(self._by_mode(res)) or "the guided mode"
+        ok = await self._fly_on_without(res, label)
+        if ok:
+            self.emit("guided", f"{len(ok)} vehicles in {label} after the climb", sysids=ok)
 
     async def _arm(self, ids: list[int]) -> FleetResult:
         """Arm every vehicle once it is ready (it has heard us, its pre-arm checks pass);
@@ -567,16 +615,28 @@ class Runner:
         return res
 
     async def _take_off(self, ids: list[int], altitude: float) -> FleetResult:
-        """NAV_TAKEOFF to every vehicle. One refused with FAILED may have disarmed while
-        others were still arming (ArduCopter disarms after DISARM_DELAY, 10 s, on the
-        ground): it is armed again and asked once more."""
+        """NAV_TAKEOFF to every vehicle. One refused with FAILED (ArduPilot) or
+        TEMPORARILY_REJECTED (PX4's word for the same) may have disarmed while others were
+        still arming (ArduCopter disarms after DISARM_DELAY, 10 s, on the ground): it is
+        armed again and asked once more."""
         fleet = self.gcs.fleet
         res = await fleet.takeoff(altitude, ids, check=False)
         again = [
             s
             for s, e in res.errors.items()
-            if isinstance(e, CommandError) and e.result is MavResult.FAILED
+            if isinstance(e, CommandError) and e.result in _REFUSED_FOR_NOW
         ]
+        # PX4 accepts NAV_TAKEOFF disarmed and waits for the arm: one that disarmed itself
+        # (COM_DISARM_PRFLT) before the command is armed again; armed, it is a no-op
+        waiting = [s for s in res.returned if self.gcs.family(s).takeoff_accepted_disarmed]
+        if waiting:
+            rearmed = await fleet.arm(waiting, check=False)
+            if rearmed.failed:
+                res = FleetResult(
+                    res.operation,
+                    {s: v for s, v in res.returned.items() if s not in rearmed.errors},
+                    {**res.errors, **rearmed.errors},
+                )
         if not again:
             return res
         self.emit("rearm", f"take-off refused by {compact_ids(again)}: arming again", sysids=again)
@@ -673,24 +733,28 @@ class Runner:
             )
 
     async def _set_gcs_failsafe(self, ids: list[int]) -> None:
-        """Each family's GCS failsafe (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT) on the
-        vehicles of that family, so a killed ground station lands them (or brings them
-        home). A vehicle that only shares a family's conventions (a generic autopilot) is
-        left as it is."""
+        """Each family's failsafe parameters on the vehicles of that family: the GCS
+        failsafe (ArduPilot FS_GCS_ENABLE; PX4 NAV_DLL_ACT after COM_DL_LOSS_T, without
+        COM_FAIL_ACT_T's Hold first), so a killed ground station lands them (or brings them
+        home), and a hold when the setpoints stop (PX4 COM_OBL_RC_ACT). A vehicle that only
+        shares a family's conventions (a generic autopilot) is left as it is. What each
+        vehicle echoed back is kept (``failsafe_params``) for the summary."""
         what = self.mission.safety.gcs_failsafe
         by_family: dict[AutopilotFamily, list[int]] = {}
         for s in ids:
             family = self.gcs.family(s)
-            if self.gcs.autopilot(s) is family.autopilot and family.gcs_failsafe_params(what):
+            if self.gcs.autopilot(s) is family.autopilot and family.failsafe_params(what):
                 by_family.setdefault(family, []).append(s)
         if not by_family:
             return
         done: list[int] = []
+        parts: list[str] = []
         for family, members in by_family.items():
-            if family.gcs_sysid_params:
+            if family.gcs_sysid_params and family.gcs_failsafe_params(what):
                 await self._check_gcs_sysid(members, family.gcs_sysid_params)
             ok = set(members)
-            for name, value in family.gcs_failsafe_params(what).items():
+            params = family.failsafe_params(what)
+            for name, value in params.items():
                 res = await self.gcs.fleet.set_param(name, value, members, check=False)
                 if res.failed:
                     self.emit(
@@ -699,11 +763,21 @@ class Runner:
                         f"{res.errors[res.failed[0]]}",
                         failed=res.failed,
                     )
+                for s, held in res.returned.items():
+                    self.failsafe_params.setdefault(s, {})[name] = held
                 ok -= set(res.failed)
-            done.extend(sorted(ok))
+            if family.gcs_failsafe_params(what):
+                done.extend(sorted(ok))
+            if ok:
+                said = ", ".join(f"{n}={v:g}" for n, v in params.items())
+                parts.append(f"{family.label} {compact_ids(sorted(ok))}: {said}")
+        if what == "keep":
+            self.emit("failsafe", "setpoint loss holds: " + "; ".join(parts))
+            return
         self.emit(
             "failsafe",
-            f"GCS failsafe: {len(done)} vehicles {what} if this ground station falls silent",
+            f"GCS failsafe: {len(done)} vehicles {what} if this ground station falls silent"
+            + (f" ({'; '.join(parts)})" if parts else ""),
         )
 
     async def _formation(self, index: int, stage: FormationStage) -> StageResult:

@@ -214,26 +214,44 @@ class Commander:
         for that long. Leaving for a non-guided mode stops this vehicle's setpoint keep-alive."""
         family = self.family(sysid)
         target = family.resolve(mode)
+        preroll = family.is_guided(target) and family.guided_preroll_s > 0
         if not family.is_guided(target):
             self.setpoints.stop([sysid])
-        elif family.guided_preroll_s > 0:
+        elif preroll:
             await self._guided_preroll(sysid, family)
-        await self.command_long(
-            sysid,
-            mav.MAV_CMD_DO_SET_MODE,
-            *family.mode_command_params(target),
-            done=self._in_mode(sysid, target),
-        )
+        for again in (preroll, False):
+            try:
+                await self.command_long(
+                    sysid,
+                    mav.MAV_CMD_DO_SET_MODE,
+                    *family.mode_command_params(target),
+                    done=self._in_mode(sysid, target),
+                )
+                break
+            except CommandError as exc:
+                # PX4 refuses OFFBOARD (TEMPORARILY_REJECTED) until it has seen the setpoints
+                # come faster than 2 Hz: a lossy link may have eaten some; stream once more
+                if not again or exc.result is not MavResult.TEMPORARILY_REJECTED:
+                    raise
+                await self._guided_preroll(sysid, family)
         return target  # type: ignore[return-value]
 
     async def _guided_preroll(self, sysid: int, family: AutopilotFamily) -> None:
-        if self.setpoints.streaming(sysid, within=0.5):
-            return
-        if math.isnan(self.table.lat[self.table.row_of(sysid)]):
-            mode = family.intents[ModeIntent.GUIDED].label
-            raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
-        self.setpoints.hold([sysid])
+        """Stream setpoints for the family's pre-roll before its guided mode is asked for:
+        a hold at the present position unless setpoints already stream (the law's, or a
+        hold just started), and in either case for the whole pre-roll, since PX4 counts
+        the rate of what it has received, not what we meant to send."""
+        if not self.setpoints.streaming(sysid, within=0.5):
+            if math.isnan(self.table.lat[self.table.row_of(sysid)]):
+                mode = family.intents[ModeIntent.GUIDED].label
+                raise LinkError(f"vehicle {sysid}: no position yet to hold while entering {mode}")
+            self.setpoints.hold([sysid])
         await self.clock.sleep(family.guided_preroll_s)
+
+    async def set_takeoff_mode(self, sysid: int) -> FlightMode:
+        """The mode the vehicle's family arms and takes off in (ArduPilot GUIDED; PX4 Hold,
+        since NAV_TAKEOFF takes a PX4 vehicle out of OFFBOARD and its climb ends in Hold)."""
+        return await self.set_mode(sysid, self.family(sysid).takeoff_intent)
 
     async def arm(self, sysid: int) -> MAVLinkMessage | Confirmed:
         """One arming command (MAV_CMD_COMPONENT_ARM_DISARM); see ``arm_when_ready``."""

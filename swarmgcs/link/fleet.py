@@ -125,6 +125,12 @@ class FleetOperations:
             f"set mode {mode}", lambda s: self._vehicles.set_mode(s, mode), sysids, **kw
         )
 
+    async def set_takeoff_mode(self, sysids=None, **kw) -> FleetResult:
+        """Each vehicle in its family's take-off mode (``AutopilotFamily.takeoff_intent``)."""
+        return await self.run(
+            "set the take-off mode", self._vehicles.set_takeoff_mode, sysids, **kw
+        )
+
     async def arm(self, sysids=None, **kw) -> FleetResult:
         return await self.run("arm", self._vehicles.arm, sysids, **kw)
 

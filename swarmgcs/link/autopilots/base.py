@@ -81,11 +81,29 @@ class AutopilotFamily:
     GCS failsafe listens to; empty when the family listens to any ground station."""
     gcs_failsafe_actions: ClassVar[Mapping[str, Mapping[str, float]]] = {}
     """Mission policy ("land", "rtl") -> the parameters that make the vehicle do it when
-    the ground station falls silent."""
+    the ground station falls silent (set in this order)."""
+    setpoint_loss_params: ClassVar[Mapping[str, float]] = {}
+    """Parameters that make the vehicle hold where it is when the setpoint stream stops
+    in the guided mode (the runner treats a vehicle whose setpoints stall as holding and
+    keeps the others clear of it); empty when it holds by itself (ArduPilot GUIDED)."""
+    takeoff_intent: ClassVar[ModeIntent] = ModeIntent.GUIDED
+    """The mode a vehicle is armed in and sent NAV_TAKEOFF from. When it is not the guided
+    mode (PX4: NAV_TAKEOFF switches to AUTO.TAKEOFF and the climb ends in Hold), the
+    vehicle is put in the guided mode after the climb (``guided_after_takeoff``)."""
+    takeoff_accepted_disarmed: ClassVar[bool] = False
+    """NAV_TAKEOFF is accepted while disarmed and the vehicle then waits for the arm (PX4),
+    rather than refused (ArduPilot: FAILED). A vehicle that disarmed itself on the ground
+    before the command came is armed again after it."""
 
     @property
     def label(self) -> str:
         return self.autopilot.label
+
+    @property
+    def guided_after_takeoff(self) -> bool:
+        """The vehicle leaves (or is never in) the guided mode for its take-off and must be
+        put in it once it has climbed."""
+        return self.takeoff_intent is not ModeIntent.GUIDED
 
     def decode_mode(self, custom_mode: int) -> Enum | None:
         """HEARTBEAT custom_mode -> the family's mode (None when unknown)."""
@@ -128,3 +146,8 @@ class AutopilotFamily:
         """The parameters that make a vehicle of this family follow ``policy`` ("land",
         "rtl") when it stops hearing the ground station; empty when there are none."""
         return self.gcs_failsafe_actions.get(policy, {})
+
+    def failsafe_params(self, policy: str) -> Mapping[str, float]:
+        """Every parameter the ground station sets before arming, in order: the setpoint-loss
+        hold, then the GCS failsafe for ``policy`` (none of it for "keep" but the hold)."""
+        return {**self.setpoint_loss_params, **self.gcs_failsafe_params(policy)}

@@ -18,7 +18,11 @@ from typing import ClassVar
 
 from .base import CUSTOM_MODE_FLAG, Autopilot, AutopilotFamily, ModeIntent, TakeoffError
 
-__all__ = ["PX4", "Px4", "Px4Mode"]
+__all__ = ["DATALINK_LOSS_S", "PX4", "Px4", "Px4Mode"]
+
+DATALINK_LOSS_S = 5
+"""s without a GCS heartbeat before a PX4 vehicle's data link is lost (COM_DL_LOSS_T, INT32;
+PX4's minimum and ArduPilot's FS_GCS_TIMEOUT default; the ground station's lost_timeout)."""
 
 
 class Px4Mode(Enum):
@@ -76,10 +80,21 @@ class Px4(AutopilotFamily):
     guided_preroll_s = 1.0
     bytewise_params = True
     gcs_failsafe_actions: ClassVar[Mapping[str, Mapping[str, float]]] = {
-        "land": {"NAV_DLL_ACT": 3},
-        "rtl": {"NAV_DLL_ACT": 2},
+        "land": {"COM_DL_LOSS_T": DATALINK_LOSS_S, "COM_FAIL_ACT_T": 0.0, "NAV_DLL_ACT": 3},
+        "rtl": {"COM_DL_LOSS_T": DATALINK_LOSS_S, "COM_FAIL_ACT_T": 0.0, "NAV_DLL_ACT": 2},
     }
-    """NAV_DLL_ACT 3: Land mode; 2: Return mode (PX4's data-link-loss actions)."""
+    """NAV_DLL_ACT 3: Land mode; 2: Return mode (PX4's data-link-loss actions), after
+    COM_DL_LOSS_T (INT32 s, default 10) without a GCS heartbeat, and COM_FAIL_ACT_T (float
+    s, default 5) of Hold first: 0, so a PX4 vehicle acts when an ArduPilot one does
+    (FS_GCS_TIMEOUT 5 s) and the ground station has just marked it lost."""
+    setpoint_loss_params: ClassVar[Mapping[str, float]] = {"COM_OBL_RC_ACT": 5}
+    """COM_OBL_RC_ACT 5: Hold when the offboard setpoints stop for COM_OF_LOSS_T (default
+    0, Position, which without RC falls back to Return: a climb to RTL_RETURN_ALT and a
+    flight home across the swarm)."""
+    takeoff_intent = ModeIntent.LOITER
+    """Armed in Hold: NAV_TAKEOFF takes a vehicle out of OFFBOARD into AUTO.TAKEOFF and the
+    climb ends in AUTO.LOITER, so OFFBOARD (its pre-roll first) comes after the climb."""
+    takeoff_accepted_disarmed = True
 
     def decode_mode(self, custom_mode: int) -> Px4Mode | None:
         main = (custom_mode >> 16) & 0xFF
