@@ -30,6 +30,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from sitl import battery, dynamics, prearm, px4
 from sitl.modes import MODES, Behaviour, LandedState, Mode, Target
+from sitl.wire import BatchEncoder
 
 if TYPE_CHECKING:
     from sitl.geodesy import LocalTangentPlane
@@ -132,8 +133,27 @@ _CHARGE_STATE = np.array(
 
 def _ints(x: np.ndarray, lo: int, hi: int) -> list[int]:
     """Round to integers, clipped to [lo, hi], NaN to 0: safe for any struct field."""
+    return _int_array(x, lo, hi).tolist()
+
+
+def _int_array(x: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """:func:`_ints` as an int64 array."""
     x = np.nan_to_num(np.asarray(x, dtype=float), nan=0.0, posinf=hi, neginf=lo)
-    return np.clip(np.rint(x), lo, hi).astype(np.int64).tolist()
+    return np.clip(np.rint(x), lo, hi).astype(np.int64)
+
+
+BATCH_MIN = 24
+"""Messages of one type in one tick from which :class:`~sitl.wire.BatchEncoder` frames them
+(numpy, one pass) rather than pymavlink one by one (measured in bench/sitl_step.py: about
+equal cost at 20, the batch ahead above)."""
+_BATCH: dict[type, BatchEncoder] = {}
+
+
+def _batch(cls: type) -> BatchEncoder:
+    enc = _BATCH.get(cls)
+    if enc is None:
+        enc = _BATCH[cls] = BatchEncoder(cls)
+    return enc
 
 
 def _floats(x: np.ndarray) -> list[float]:
@@ -279,6 +299,40 @@ class Telemetry:
         enc(np.array([i]), self.world.time_s)
         return True
 
+    def _send(self, cls: type, rows: np.ndarray, fields: dict[str, object]) -> None:
+        """One ``cls`` message from each vehicle of ``rows``, its fields by name (a scalar
+        for all, or one value per row; missing fields are zero): framed in one batch when
+        there are many and none signs, else by each vehicle's pymavlink object. Either way
+        the frame, its sequence number and the counters are the vehicle's own."""
+        mavs = self.mav
+        idx = rows.tolist()
+        if len(idx) >= BATCH_MIN and not any(mavs[i].signing.sign_outgoing for i in idx):
+            frames = _batch(cls).encode(
+                [mavs[i].seq for i in idx],
+                [mavs[i].srcSystem for i in idx],
+                mavs[idx[0]].srcComponent,
+                fields,
+            )
+            for i, frame in zip(idx, frames, strict=True):
+                m = mavs[i]
+                m.file.write(frame)
+                m.seq = (m.seq + 1) % 256
+                m.total_packets_sent += 1
+                m.total_bytes_sent += len(frame)
+            return
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        cols = []
+        for name in cls.fieldnames:
+            v = fields.get(name, [0] * lengths[name] if lengths[name] else 0)
+            if isinstance(v, np.ndarray):
+                cols.append(v.tolist())
+            elif isinstance(v, list) and not lengths[name]:
+                cols.append(v)
+            else:
+                cols.append([v] * len(idx))
+        for k, i in enumerate(idx):
+            mavs[i].send(cls(*(c[k] for c in cols)))
+
     # ---- encoders: rows (K,) -> K messages ---------------------------------------------------
     def _heartbeat(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -314,15 +368,18 @@ class Telemetry:
             mode[theirs] = m4
             status = np.where(theirs, 0, status)
             status[theirs] = s4
-        for i, b, m, st, ap in zip(
-            rows.tolist(),
-            base.tolist(),
-            mode.tolist(),
-            status.tolist(),
-            autopilot.tolist(),
-            strict=True,
-        ):
-            self.mav[i].heartbeat_send(M.MAV_TYPE_QUADROTOR, ap, b, m, st, 3)
+        self._send(
+            M.MAVLink_heartbeat_message,
+            rows,
+            {
+                "type": M.MAV_TYPE_QUADROTOR,
+                "autopilot": autopilot,
+                "base_mode": np.asarray(base, dtype=np.int64),
+                "custom_mode": np.asarray(mode, dtype=np.int64),
+                "system_status": np.asarray(status, dtype=np.int64),
+                "mavlink_version": 3,
+            },
+        )
 
     def _sys_status(self, rows: np.ndarray, now: float) -> None:
         """As ArduPilot: MAV_SYS_STATUS_PREARM_CHECK is present and enabled on every vehicle
@@ -333,13 +390,19 @@ class Telemetry:
         health &= ~np.where(prearm.ok(vs)[rows], 0, M.MAV_SYS_STATUS_PREARM_CHECK)
         # ArduCopter: the battery is unhealthy once it has failsafed
         health &= ~np.where(vs.battery_failsafe[rows] > 0, M.MAV_SYS_STATUS_SENSOR_BATTERY, 0)
-        mv = _ints(battery.voltage(vs)[rows] * 1000.0, 0, 65535)
-        ca = _ints(vs.battery_current_a[rows] * 100.0, -1, 32767)
-        pct = _ints(battery.remaining(vs)[rows] * 100.0, 0, 100)
-        for i, h, v, c, p in zip(rows.tolist(), health.tolist(), mv, ca, pct, strict=True):
-            self.mav[i].sys_status_send(
-                SENSORS_PRESENT, SENSORS_PRESENT, h, 150, v, c, p, 0, 0, 0, 0, 0, 0, 0, 0, 0
-            )
+        self._send(
+            M.MAVLink_sys_status_message,
+            rows,
+            {
+                "onboard_control_sensors_present": SENSORS_PRESENT,
+                "onboard_control_sensors_enabled": SENSORS_PRESENT,
+                "onboard_control_sensors_health": health,
+                "load": 150,
+                "voltage_battery": _int_array(battery.voltage(vs)[rows] * 1000.0, 0, 65535),
+                "current_battery": _int_array(vs.battery_current_a[rows] * 100.0, -1, 32767),
+                "battery_remaining": _int_array(battery.remaining(vs)[rows] * 100.0, 0, 100),
+            },
+        )
 
     def _gps(self, now: float) -> tuple[np.ndarray, np.ndarray]:
         """This tick's GPS fix for every vehicle (the receiver model advances once per tick)."""
@@ -379,33 +442,27 @@ class Telemetry:
         cog = np.degrees(np.arctan2(vel[:, 0], vel[:, 1])) % 360.0
         # no fix: NO_FIX with SIM_GPS_DISABLE, NO_GPS (0) for a receiver lost (gps_loss)
         none = np.where(vs.gps_lost[rows], M.GPS_FIX_TYPE_NO_GPS, M.GPS_FIX_TYPE_NO_FIX)
-        fix = np.where(ok, M.GPS_FIX_TYPE_3D_FIX, none).tolist()
-        lat_i = _ints(np.where(ok, lat * 1e7, 0), -900000000, 900000000)
-        lon_i = _ints(np.where(ok, lon * 1e7, 0), -1800000000, 1800000000)
-        alt_i = _ints(np.where(ok, alt * 1e3, 0), -(2**31), 2**31 - 1)
-        vel_i = _ints(speed * 100.0, 0, 65534)
-        cog_i = _ints(np.where(speed > 0.2, cog * 100.0, 0), 0, 35999)
-        sats = np.where(ok, 10, 0).tolist()
-        t_us = self._boot_us(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].gps_raw_int_send(
-                t_us[k],
-                fix[k],
-                lat_i[k],
-                lon_i[k],
-                alt_i[k],
-                121,
-                200,
-                vel_i[k],
-                cog_i[k],
-                sats[k],
-                alt_i[k],
-                300,
-                500,
-                100,
-                0,
-                0,
-            )
+        alt_i = _int_array(np.where(ok, alt * 1e3, 0), -(2**31), 2**31 - 1)
+        self._send(
+            M.MAVLink_gps_raw_int_message,
+            rows,
+            {
+                "time_usec": np.asarray(self._boot_us(rows, now), dtype=np.int64),
+                "fix_type": np.where(ok, M.GPS_FIX_TYPE_3D_FIX, none),
+                "lat": _int_array(np.where(ok, lat * 1e7, 0), -900000000, 900000000),
+                "lon": _int_array(np.where(ok, lon * 1e7, 0), -1800000000, 1800000000),
+                "alt": alt_i,
+                "eph": 121,
+                "epv": 200,
+                "vel": _int_array(speed * 100.0, 0, 65534),
+                "cog": _int_array(np.where(speed > 0.2, cog * 100.0, 0), 0, 35999),
+                "satellites_visible": np.where(ok, 10, 0),
+                "alt_ellipsoid": alt_i,
+                "h_acc": 300,
+                "v_acc": 500,
+                "vel_acc": 100,
+            },
+        )
 
     def _global_position_int(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -413,78 +470,105 @@ class Telemetry:
         pos, vel = self._reported(rows, w.position_enu[rows], now), w.velocity_enu[rows]
         lat, lon, alt = self.ltp.enu_to_geodetic(pos)
         hdg = np.degrees(yaw_ned(w.euler[rows, 2])) % 360.0
-        lat_i = _ints(lat * 1e7, -900000000, 900000000)
-        lon_i = _ints(lon * 1e7, -1800000000, 1800000000)
-        alt_i = _ints(alt * 1e3, -(2**31), 2**31 - 1)
-        rel_i = _ints((pos[:, 2] - vs.home_enu[rows, 2]) * 1e3, -(2**31), 2**31 - 1)
-        vn = _ints(vel[:, 1] * 100.0, -32768, 32767)
-        ve = _ints(vel[:, 0] * 100.0, -32768, 32767)
-        vd = _ints(-vel[:, 2] * 100.0, -32768, 32767)
-        hdg_i = [h % 36000 for h in _ints(hdg * 100.0, 0, 36000)]
-        t_ms = self._boot_ms(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].global_position_int_send(
-                t_ms[k], lat_i[k], lon_i[k], alt_i[k], rel_i[k], vn[k], ve[k], vd[k], hdg_i[k]
-            )
+        self._send(
+            M.MAVLink_global_position_int_message,
+            rows,
+            {
+                "time_boot_ms": np.asarray(self._boot_ms(rows, now), dtype=np.int64),
+                "lat": _int_array(lat * 1e7, -900000000, 900000000),
+                "lon": _int_array(lon * 1e7, -1800000000, 1800000000),
+                "alt": _int_array(alt * 1e3, -(2**31), 2**31 - 1),
+                "relative_alt": _int_array(
+                    (pos[:, 2] - vs.home_enu[rows, 2]) * 1e3, -(2**31), 2**31 - 1
+                ),
+                "vx": _int_array(vel[:, 1] * 100.0, -32768, 32767),
+                "vy": _int_array(vel[:, 0] * 100.0, -32768, 32767),
+                "vz": _int_array(-vel[:, 2] * 100.0, -32768, 32767),
+                "hdg": _int_array(hdg * 100.0, 0, 36000) % 36000,
+            },
+        )
 
     def _local_position_ned(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
         w = self.world
         d = self._reported(rows, w.position_enu[rows], now) - vs.origin_enu[rows]
         v = w.velocity_enu[rows]
-        ned = _floats(np.column_stack([d[:, 1], d[:, 0], -d[:, 2], v[:, 1], v[:, 0], -v[:, 2]]))
-        t_ms = self._boot_ms(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].local_position_ned_send(t_ms[k], *ned[k])
+        self._send(
+            M.MAVLink_local_position_ned_message,
+            rows,
+            {
+                "time_boot_ms": np.asarray(self._boot_ms(rows, now), dtype=np.int64),
+                "x": d[:, 1],
+                "y": d[:, 0],
+                "z": -d[:, 2],
+                "vx": v[:, 1],
+                "vy": v[:, 0],
+                "vz": -v[:, 2],
+            },
+        )
 
     def _attitude(self, rows: np.ndarray, now: float) -> None:
         w = self.world
         e = w.euler[rows]
         rate = w.state[rows][:, dynamics.W]
-        att = _floats(
-            np.column_stack(
-                [e[:, 0], -e[:, 1], yaw_ned(e[:, 2]), rate[:, 0], -rate[:, 1], -rate[:, 2]]
-            )
+        self._send(
+            M.MAVLink_attitude_message,
+            rows,
+            {
+                "time_boot_ms": np.asarray(self._boot_ms(rows, now), dtype=np.int64),
+                "roll": e[:, 0],
+                "pitch": -e[:, 1],
+                "yaw": yaw_ned(e[:, 2]),
+                "rollspeed": rate[:, 0],
+                "pitchspeed": -rate[:, 1],
+                "yawspeed": -rate[:, 2],
+            },
         )
-        t_ms = self._boot_ms(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].attitude_send(t_ms[k], *att[k])
 
     def _extended_sys_state(self, rows: np.ndarray, now: float) -> None:
-        vs = self.states
-        for i, ls in zip(rows.tolist(), vs.landed_state[rows].tolist(), strict=True):
-            self.mav[i].extended_sys_state_send(M.MAV_VTOL_STATE_UNDEFINED, ls)
+        self._send(
+            M.MAVLink_extended_sys_state_message,
+            rows,
+            {
+                "vtol_state": M.MAV_VTOL_STATE_UNDEFINED,
+                "landed_state": self.states.landed_state[rows].astype(np.int64),
+            },
+        )
 
     def _system_time(self, rows: np.ndarray, now: float) -> None:
-        t_unix = int((self.unix_epoch_s + now) * 1e6)
-        t_ms = self._boot_ms(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].system_time_send(t_unix, t_ms[k])
+        self._send(
+            M.MAVLink_system_time_message,
+            rows,
+            {
+                "time_unix_usec": int((self.unix_epoch_s + now) * 1e6),
+                "time_boot_ms": np.asarray(self._boot_ms(rows, now), dtype=np.int64),
+            },
+        )
 
     def _battery_status(self, rows: np.ndarray, now: float) -> None:
         """As GCS_MAVLINK::send_battery_status for battery 1 without cell voltages: the pack's
         voltage in the first cell, current, charge used, charge left, and the failsafe
         level as the charge state."""
         vs = self.states
-        mv = _ints(battery.voltage(vs)[rows] * 1000.0, 0, _NO_CELL - 1)
-        ca = _ints(vs.battery_current_a[rows] * 100.0, -1, 32767)
-        used = _ints(vs.battery_used_mah[rows], 0, 2**31 - 1)
-        pct = _ints(battery.remaining(vs)[rows] * 100.0, 0, 100)
-        state = _CHARGE_STATE[np.clip(vs.battery_failsafe[rows], 0, 2)].tolist()
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].battery_status_send(
-                0,
-                M.MAV_BATTERY_FUNCTION_UNKNOWN,
-                M.MAV_BATTERY_TYPE_UNKNOWN,
-                32767,  # INT16_MAX: no temperature
-                [mv[k]] + [_NO_CELL] * 9,
-                ca[k],
-                used[k],
-                -1,  # energy not measured
-                pct[k],
-                0,
-                state[k],
-            )
+        volts = np.full((rows.size, 10), _NO_CELL, dtype=np.int64)
+        volts[:, 0] = _int_array(battery.voltage(vs)[rows] * 1000.0, 0, _NO_CELL - 1)
+        self._send(
+            M.MAVLink_battery_status_message,
+            rows,
+            {
+                "id": 0,
+                "battery_function": M.MAV_BATTERY_FUNCTION_UNKNOWN,
+                "type": M.MAV_BATTERY_TYPE_UNKNOWN,
+                "temperature": 32767,  # INT16_MAX: no temperature
+                "voltages": volts,
+                "current_battery": _int_array(vs.battery_current_a[rows] * 100.0, -1, 32767),
+                "current_consumed": _int_array(vs.battery_used_mah[rows], 0, 2**31 - 1),
+                "energy_consumed": -1,  # not measured
+                "battery_remaining": _int_array(battery.remaining(vs)[rows] * 100.0, 0, 100),
+                "time_remaining": 0,
+                "charge_state": _CHARGE_STATE[np.clip(vs.battery_failsafe[rows], 0, 2)],
+            },
+        )
 
     def _home_position(self, rows: np.ndarray, now: float) -> None:
         vs = self.states
@@ -514,27 +598,22 @@ class Telemetry:
         posvel = ~vel_only & (vs.target[rows] == Target.POSVEL)
         mask = np.where(
             vel_only, _TARGET_MASK_VEL, np.where(posvel, _TARGET_MASK_POSVEL, _TARGET_MASK_POS)
-        ).tolist()
-        lat_i = _ints(np.where(vel_only, 0, lat * 1e7), -900000000, 900000000)
-        lon_i = _ints(np.where(vel_only, 0, lon * 1e7), -1800000000, 1800000000)
-        alt_f = _floats(np.where(vel_only, 0.0, alt))
-        v = _floats(np.column_stack([vel[:, 1], vel[:, 0], -vel[:, 2]]))
-        t_ms = self._boot_ms(rows, now)
-        for k, i in enumerate(rows.tolist()):
-            self.mav[i].position_target_global_int_send(
-                t_ms[k],
-                M.MAV_FRAME_GLOBAL,
-                mask[k],
-                lat_i[k],
-                lon_i[k],
-                alt_f[k],
-                *v[k],
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-                0.0,
-            )
+        )
+        self._send(
+            M.MAVLink_position_target_global_int_message,
+            rows,
+            {
+                "time_boot_ms": np.asarray(self._boot_ms(rows, now), dtype=np.int64),
+                "coordinate_frame": M.MAV_FRAME_GLOBAL,
+                "type_mask": mask,
+                "lat_int": _int_array(np.where(vel_only, 0, lat * 1e7), -900000000, 900000000),
+                "lon_int": _int_array(np.where(vel_only, 0, lon * 1e7), -1800000000, 1800000000),
+                "alt": np.where(vel_only, 0.0, alt),
+                "vx": vel[:, 1],
+                "vy": vel[:, 0],
+                "vz": -vel[:, 2],
+            },
+        )
 
     def _autopilot_version(self, rows: np.ndarray, now: float) -> None:
         autopilot = self.states.autopilot
