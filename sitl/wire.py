@@ -88,18 +88,26 @@ class BatchEncoder:
         ]
 
 
+def _crc_table() -> np.ndarray:
+    """MAVLink's X.25 step ``crc' = (crc >> 8) ^ T[(crc ^ byte) & 0xFF]``: its terms in
+    ``tmp = (byte ^ crc) & 0xFF`` (mavcrc.x25crc.accumulate) for every byte value."""
+    x = np.arange(256, dtype=np.int32)
+    t = (x ^ (x << 4)) & 0xFF
+    return ((t << 8) ^ (t << 3) ^ (t >> 4)) & 0xFFFF
+
+
+_TABLE = _crc_table()
+
+
 def _x25(frames: np.ndarray, lens: np.ndarray, crc_extra: int) -> np.ndarray:
     """(K,) the MAVLink CRC of each frame: X.25 (CRC-16/MCRF4XX) over the header after
     STX and the first ``lens`` payload bytes, then the CRC extra."""
     crc = np.full(frames.shape[0], 0xFFFF, dtype=np.int32)
-    data = frames.astype(np.int32)
+    data = frames.T.astype(np.int32)  # one row per byte position
     shortest = _HEADER + int(lens.min())
     longest = _HEADER + int(lens.max())
+    table = _TABLE
     for j in range(1, longest):
-        tmp = data[:, j] ^ (crc & 0xFF)
-        tmp = (tmp ^ (tmp << 4)) & 0xFF
-        new = ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+        new = (crc >> 8) ^ table[(crc ^ data[j]) & 0xFF]
         crc = new if j < shortest else np.where(j < _HEADER + lens, new, crc)
-    tmp = crc_extra ^ (crc & 0xFF)
-    tmp = (tmp ^ (tmp << 4)) & 0xFF
-    return ((crc >> 8) ^ (tmp << 8) ^ (tmp << 3) ^ (tmp >> 4)) & 0xFFFF
+    return (crc >> 8) ^ table[(crc ^ crc_extra) & 0xFF]
