@@ -40,6 +40,7 @@ from sitl.impair import ChannelSpec, Impairment
 from sitl.modes import LandedState, Mode
 from sitl.params import load_airframe
 from sitl.server import Link, LinkStats, Server, SharedPort, VehiclePorts, parse_datagram
+from sitl.telemetry import PHASE_SPREAD_S
 from sitl.vehicle import Fleet
 from sitl.world import Motors, World
 
@@ -367,7 +368,9 @@ def test_link_down_both_ways_silences_the_vehicle_and_its_gcs_failsafe_lands_it(
     # Nothing from vehicle 2 in [4, 12); frames again from the tick at 12 s.
     assert rig.sent_in(1, 3.0, 4.0) > 15
     assert rig.sent_in(1, 4.0, 12.0) == 0
-    assert min(t for t, row, _ in rig.wire.frames if row == 1 and t >= 4.0) == pytest.approx(12.0)
+    # (at vehicle 2's stream phase: within one phase spread of the tick)
+    first = min(t for t, row, _ in rig.wire.frames if row == 1 and t >= 4.0)
+    assert 12.0 - 1e-9 <= first < 12.0 + PHASE_SPREAD_S
     assert len(rig.msgs(1, "GLOBAL_POSITION_INT", 12.0, 14.0)) == 8  # 4 Hz again
     # Vehicle 1 (no fault) sent throughout: GLOBAL_POSITION_INT at 4 Hz.
     assert len(rig.msgs(0, "GLOBAL_POSITION_INT", 4.0, 12.0)) == 32
@@ -608,7 +611,9 @@ def test_a_reboot_is_silence_then_a_fresh_vehicle_on_the_ground():
     assert rig.sent_in(1, 4.0, 7.0) == 0  # silent both ways
     assert rig.world.position_enu[1, 2] == 0.0  # unpowered, it fell
     rig.run_until(9.0)
-    assert min(t for t, row, _ in rig.wire.frames if row == 1 and t >= 4.0) == pytest.approx(7.0)
+    # (at vehicle 2's stream phase: within one phase spread of the tick)
+    first = min(t for t, row, _ in rig.wire.frames if row == 1 and t >= 4.0)
+    assert 7.0 - 1e-9 <= first < 7.0 + PHASE_SPREAD_S
     hb = rig.msgs(1, "HEARTBEAT", 7.0, 9.0)[0][1]
     assert not hb.base_mode & ARMED and hb.custom_mode == Mode.STABILIZE
     assert hb.system_status == M.MAV_STATE_STANDBY

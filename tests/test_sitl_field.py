@@ -485,7 +485,7 @@ def test_shared_port_impairs_each_vehicle_on_its_own():
     srv = Server(f, link)
     try:
         seen = {1: 0, 2: 0, 3: 0}
-        for _ in range(200):
+        for _ in range(190):  # 1.9 s: every vehicle's stream phase sends as many messages
             srv.tick()
             for m in gcs.drain():
                 seen[m.get_srcSystem()] += 1

@@ -163,3 +163,32 @@ def test_neither_the_state_nor_the_telemetry_imports_the_vehicle_layer():
     g = graph()
     assert "sitl.vehicle" not in g["sitl.telemetry"] and "sitl.vehicle" not in g["sitl.state"]
     assert "sitl.telemetry" not in g["sitl.state"]
+
+
+def test_a_vehicles_streams_share_ticks_so_its_messages_share_datagrams():
+    # GLOBAL_POSITION_INT asked at 10 Hz at an odd moment, the rest at their defaults
+    # (1, 2, 4 and 0.2 Hz): the vehicle sends on at most 12 ticks a second (10 on the
+    # 100 ms grid, 2 more for the 4 Hz streams), not one tick per message (25 a second)
+    bench = Bench()
+    tel = bench.telemetry
+    assert tel.set_interval(0, M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 100_000) == 0
+    t0 = bench.world.time_s
+    busy = np.zeros(3, dtype=int)
+    for box in bench.outboxes:
+        box.frames.clear()
+    counts = np.zeros(3, dtype=int)
+    for step in range(1000):  # 10 s
+        now = t0 + 0.01 * (step + 1)
+        bench.world.time_s = now
+        before = [len(b.frames) for b in bench.outboxes]
+        tel.tick(now)
+        for i, b in enumerate(bench.outboxes):
+            busy[i] += len(b.frames) > before[i]
+            counts[i] += len(b.frames) - before[i]
+    gpi = [m for f in bench.outboxes[0].frames for m in bench.parser.parse_buffer(f) or []]
+    gpi = [m for m in gpi if m.get_msgId() == M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
+    assert len(gpi) == pytest.approx(100, abs=1)  # 10 Hz kept
+    assert busy[0] <= 12 * 10 + 1, busy
+    assert busy[1] <= 4 * 10 + 1 and counts[1] >= 2.5 * busy[1]  # defaults: 4 ticks/s
+    # one grid for every vehicle: a message type falls due for all at once (batched)
+    assert set(tel.phase.tolist()) == {0.0}
