@@ -43,10 +43,11 @@ _EPS_S = 1e-6
 PHASE_SPREAD_S = 0.01
 """s: the vehicles' stream phases are spread over the ticks of this many seconds; one tick:
 every vehicle on the same grid, so one message type falls due for many vehicles at once
-and is framed in one batch (:mod:`sitl.wire`). Measured, 100 vehicles and a ground station
-for 20 s (``python -m sitl --count 100`` with a GroundStation asking its streams): the
-simulator's CPU 2.73 s before phases, 4.16 s with the vehicles spread over 100 ms (too few
-due at once to batch), 1.31 s on one grid; datagrams sent 26,047 before, 19,300 after."""
+and is framed in one batch (:mod:`sitl.wire`); spread over 100 ms, too few fell due at once
+to batch and the simulator's CPU went up by half. Measured in one run,
+``python3 bench/sitl_with_gcs.py --count 250 --trees WT_03f2a71 WT_712f75a .`` (vehicles on
+the ground, a ground station's streams, 15 s): CPU 3.86 s before batching, 3.62 s batched,
+2.11 s batched on one grid; datagrams sent 65,799, 66,573, 49,232."""
 
 
 @dataclass(frozen=True)
