@@ -759,8 +759,8 @@ class Runner:
                 if res.failed:
                     self.emit(
                         "warning",
-                        f"could not set the GCS failsafe ({what}) on {res.failed}: "
-                        f"{res.errors[res.failed[0]]}",
+                        f"could not set the GCS failsafe ({what}) on {compact_ids(res.failed)}: "
+                        + grouped_lines({v: error_reason(res.errors[v]) for v in res.failed}),
                         failed=res.failed,
                     )
                 for s, held in res.returned.items():
