@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("swarmgcs.report", "write a flight's figures and print its summary"),
     "tui": ("swarmgcs.tui.monitor", "watch vehicles in the TUI without flying a mission"),
     "keygen": ("swarmgcs.keygen", "write a new MAVLink 2 signing key file"),
+    "tune": ("swarmgcs.tune", "identify the vehicles flown in a log; recommend law gains and T"),
     "signing": ("swarmgcs.signing", "signing setup: give vehicles a signing key, confirm each"),
 }
 

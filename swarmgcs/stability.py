@@ -61,6 +61,15 @@ ALTITUDE_KD = 6.0
 """1/s: the on-board altitude loop's derivative gain."""
 F450_PD = ((POSITION_KP, POSITION_KD), (ALTITUDE_KP, ALTITUDE_KD))
 """(kp, kd) of the F450 cascade's horizontal and vertical position loops."""
+
+
+def pd_gains_from_response(wn: float, zeta: float) -> tuple[float, float]:
+    """(kp 1/s^2, kd 1/s) of the position PD whose closed loop has natural frequency wn
+    (1/s) and damping ratio zeta: kp = wn^2, kd = 2 zeta wn (what ``pd_gains`` takes, so
+    an identified vehicle is checked as the F450's nominal loop is)."""
+    return (wn * wn, 2.0 * zeta * wn)
+
+
 MIN_DAMPING = 0.4
 """Damping ratio below which a significant pole counts as oscillating (a second-order
 step response then overshoots by more than 25 %)."""
