@@ -3,6 +3,7 @@ from a flight log, then recommend law gains and T through the stability check.""
 
 from __future__ import annotations
 
+import contextlib
 import io
 import json
 import sys
@@ -239,12 +240,21 @@ def paper_flight(tmp_path_factory):
     return log_dir
 
 
+@pytest.fixture(scope="module")
+def tuned(paper_flight):
+    """`swarmgcs tune` on the flight, once: (exit code, stdout, stderr, tune.json)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(["tune", str(paper_flight), "--mission", str(MISSION)])
+    result = json.loads((paper_flight / "tune.json").read_text()) if code == 0 else None
+    return code, out.getvalue(), err.getvalue(), result
+
+
 @pytest.mark.slow
-def test_tune_a_flight_of_the_bundled_sitl(paper_flight, capsys):
-    code, out, err = _tune(capsys, paper_flight, "--mission", MISSION)
+def test_tune_a_flight_of_the_bundled_sitl(tuned):
+    code, out, err, result = tuned
     assert code == 0, err
     assert len(out.splitlines()) <= 40  # one screen
-    result = json.loads((paper_flight / "tune.json").read_text())
     assert len(result["vehicles"]) == 20
     med = result["fleet_median"]
     for axis in ("x", "y", "z"):
@@ -261,14 +271,48 @@ CASCADE = {  # the airframe's position loops as a PD: wn = sqrt(kp), zeta = kd /
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="not met yet: the paper's mission excites the vehicles "
-    "weakly (p_d - p = T u) and its climb is speed-limited; the fit gives "
-    "horizontal wn ~1.6, zeta ~0.35, tau ~0.08 s and vertical wn ~2.0, zeta ~1.04",
+    reason="not met: in the paper's mission p_d - p = T u and v_d = u, which hardly excite "
+    "kp, and the climb is speed-limited; the fit gives horizontal wn ~1.6, zeta ~0.35, "
+    "tau ~0.08 s and vertical wn ~2.0, zeta ~1.04 (needs an identification step, item 2)",
 )
-def test_the_identified_response_is_the_cascades(paper_flight, capsys):
-    code, _, err = _tune(capsys, paper_flight, "--mission", MISSION)
+def test_the_identified_response_is_the_cascades(tuned):
+    code, _, err, result = tuned
     assert code == 0, err
-    med = json.loads((paper_flight / "tune.json").read_text())["fleet_median"]
+    med = result["fleet_median"]
     for axis, (wn, zeta) in CASCADE.items():
         assert med[axis]["wn"] == pytest.approx(wn, rel=0.10)
         assert med[axis]["zeta"] == pytest.approx(zeta, rel=0.10)
+
+
+def _cascade_step(axis: int, step_m: float = 1.0, duration_s: float = 8.0) -> tune.Segment:
+    """The bundled SITL's physics and cascade alone (sitl.world, no link): a position step
+    of ``step_m`` on ``axis`` with no velocity feed-forward, sampled at 10 Hz."""
+    from sitl.params import load_airframe
+    from sitl.world import World
+
+    w = World(load_airframe("f450"), np.array([[0.0, 0.0, 30.0]]), np.array([np.pi / 2]))
+    rows = []
+    for k in range(round(duration_s / 0.01)):
+        if k % 10 == 0:
+            p_d = np.array([0.0, 0.0, 30.0])
+            p_d[axis] += step_m if k >= 100 else 0.0
+            w.setpoints.position_enu[0] = p_d
+            w.setpoints.velocity_enu[0] = 0.0
+            rows.append((k * 0.01, w.position_enu[0].copy(), w.velocity_enu[0].copy(), p_d))
+        w.step(round(0.01 / w.dt))
+    t = np.array([r[0] for r in rows])
+    p, v, p_d = (np.array([r[i] for r in rows]) for i in (1, 2, 3))
+    moved = tuple(bool(m) for m in np.abs(p_d - p_d[0]).max(axis=0) >= 0.5)
+    return tune.Segment(0, "step", t, p, v, p_d, np.zeros_like(p_d), moved=moved)
+
+
+@pytest.mark.parametrize(("axis", "loop"), [(0, "h"), (2, "z")])
+def test_a_clean_step_on_the_sitl_cascade(axis, loop):
+    """What the cascade's closed loop is, measured: its damping is the position PD's
+    (within 10 %), its natural frequency is not (the inner loops: horizontal wn 1.14 1/s
+    behind a 0.31 s delay against sqrt(2) = 1.41, vertical 3.6 against sqrt(10) = 3.16)."""
+    fit = tune.fit_vehicle_axis([_cascade_step(axis)], axis)
+    wn, zeta = CASCADE[loop]
+    assert fit.zeta == pytest.approx(zeta, rel=0.10)
+    assert fit.wn == pytest.approx(wn, rel=0.25)
+    assert fit.residual_m < 0.005
