@@ -200,8 +200,9 @@ def test_a_bad_mission_file(tmp_path, capsys):
 
 
 # ---- a flight of the bundled SITL -----------------------------------------------------
-@pytest.fixture(scope="module")
-def paper_flight(tmp_path_factory):
+def _fly(mission_path: Path, log_dir: Path) -> dict:
+    """Fly a mission on the bundled SITL in this process, in virtual time, with a flight log
+    (tests/inprocess.py, tests/virtualtime.py); returns the summary."""
     sys.path.insert(0, str(Path(__file__).parent))
     from inprocess import InProcessSitl, flying
     from virtualtime import run_virtual
@@ -210,8 +211,7 @@ def paper_flight(tmp_path_factory):
     from swarmgcs.link.gcs import GroundStation
     from swarmgcs.runner import Runner
 
-    m = mission_mod.load(MISSION)
-    log_dir = tmp_path_factory.mktemp("tune") / "flight"
+    m = mission_mod.load(mission_path)
 
     async def fly():
         sim = InProcessSitl.for_mission(m)
@@ -235,19 +235,33 @@ def paper_flight(tmp_path_factory):
             log.close(summary)
             return summary
 
-    summary = run_virtual(fly(), timeout=900.0)
-    assert summary["result"] == "ok"
+    return run_virtual(fly(), timeout=900.0)
+
+
+def _tune_quietly(log_dir: Path, mission_path: Path):
+    """`swarmgcs tune` once: (exit code, stdout, stderr, tune.json or None)."""
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        code = cli.main(["tune", str(log_dir), "--mission", str(mission_path)])
+    result = json.loads((log_dir / "tune.json").read_text()) if code == 0 else None
+    return code, out.getvalue(), err.getvalue(), result
+
+
+def _triangle(summary: dict) -> dict:
+    return next(s for s in summary["stages"] if s["name"] == "triangle")
+
+
+@pytest.fixture(scope="module")
+def paper_flight(tmp_path_factory):
+    log_dir = tmp_path_factory.mktemp("tune") / "flight"
+    assert _fly(MISSION, log_dir)["result"] == "ok"
     return log_dir
 
 
 @pytest.fixture(scope="module")
 def tuned(paper_flight):
     """`swarmgcs tune` on the flight, once: (exit code, stdout, stderr, tune.json)."""
-    out, err = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
-        code = cli.main(["tune", str(paper_flight), "--mission", str(MISSION)])
-    result = json.loads((paper_flight / "tune.json").read_text()) if code == 0 else None
-    return code, out.getvalue(), err.getvalue(), result
+    return _tune_quietly(paper_flight, MISSION)
 
 
 @pytest.mark.slow
@@ -316,3 +330,40 @@ def test_a_clean_step_on_the_sitl_cascade(axis, loop):
     assert fit.zeta == pytest.approx(zeta, rel=0.10)
     assert fit.wn == pytest.approx(wn, rel=0.25)
     assert fit.residual_m < 0.005
+
+
+def _with(text: str, **keys: object) -> str:
+    """The mission text with [control] keys replaced and [sitl] keys added."""
+    import re
+
+    for key, value in keys.items():
+        if key == "airframe":
+            text = text.replace("[sitl]\n", f'[sitl]\nairframe = "{value}"\n', 1)
+        else:
+            text, n = re.subn(rf"(?m)^{key} = [^#\n]*", f"{key} = {value!r} ", text, count=1)
+            assert n == 1, key
+    return text
+
+
+@pytest.mark.slow
+def test_a_slower_airframe_is_tuned_and_flies_under_tolerance(tmp_path):
+    """sitl/airframes/f450-soft.toml (soft, underdamped position gains) flown with the
+    paper's gains overshoots the triangle past its tolerance; `tune` on that flight
+    recommends smaller gains; flown with them the overshoot is under the tolerance."""
+    soft = tmp_path / "soft.toml"
+    soft.write_text(_with(MISSION.read_text(), airframe="f450-soft"))
+    first = _fly(soft, tmp_path / "first")
+    tolerance = 0.5
+    assert _triangle(first)["max_overshoot_m"] > tolerance
+    code, out, err, result = _tune_quietly(tmp_path / "first", soft)
+    assert code == 0, err
+    assert result["found"] and not result["keep_mission_gains"], out
+    rec = result["recommended"]
+    assert rec["k_f"] < 0.6 and rec["k_g"] < 0.4
+    tuned_mission = tmp_path / "tuned.toml"
+    tuned_mission.write_text(
+        _with(soft.read_text(), k_f=round(rec["k_f"], 4), k_g=round(rec["k_g"], 4), T=rec["T"])
+    )
+    second = _fly(tuned_mission, tmp_path / "second")
+    assert second["result"] == "ok"
+    assert _triangle(second)["max_overshoot_m"] < tolerance
