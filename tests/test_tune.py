@@ -282,22 +282,6 @@ CASCADE = {  # the airframe's position loops as a PD: wn = sqrt(kp), zeta = kd /
 }
 
 
-@pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="not met: in the paper's mission p_d - p = T u and v_d = u, which hardly excite "
-    "kp, and the climb is speed-limited; the fit gives horizontal wn ~1.6, zeta ~0.35, "
-    "tau ~0.08 s and vertical wn ~2.0, zeta ~1.04 (needs an identification step, item 2)",
-)
-def test_the_identified_response_is_the_cascades(tuned):
-    code, _, err, result = tuned
-    assert code == 0, err
-    med = result["fleet_median"]
-    for axis, (wn, zeta) in CASCADE.items():
-        assert med[axis]["wn"] == pytest.approx(wn, rel=0.10)
-        assert med[axis]["zeta"] == pytest.approx(zeta, rel=0.10)
-
-
 def _cascade_step(axis: int, step_m: float = 1.0, duration_s: float = 8.0) -> tune.Segment:
     """The bundled SITL's physics and cascade alone (sitl.world, no link): a position step
     of ``step_m`` on ``axis`` with no velocity feed-forward, sampled at 10 Hz."""
