@@ -158,6 +158,8 @@ _BATCH: dict[type, BatchEncoder] = {}
 
 
 def _batch(cls: type) -> BatchEncoder:
+    """The batch encoder of a message class (its layout, and ``array_length`` per field
+    for the one-by-one path), made once."""
     enc = _BATCH.get(cls)
     if enc is None:
         enc = _BATCH[cls] = BatchEncoder(cls)
@@ -354,7 +356,7 @@ class Telemetry:
                 m.total_packets_sent += 1
                 m.total_bytes_sent += len(frame)
             return
-        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        lengths = _batch(cls).array_length
         cols = []
         for name in cls.fieldnames:
             v = fields.get(name, [0] * lengths[name] if lengths[name] else 0)

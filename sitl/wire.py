@@ -38,6 +38,8 @@ class BatchEncoder:
         for name, code, n in zip(cls.ordered_fieldnames, codes, cls.array_lengths, strict=True):
             dt = _NP_OF_STRUCT[code]
             fields.append((name, dt, (n,)) if n else (name, dt))
+        self.array_length = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        """Field name -> its array length (0: a scalar)."""
         self.payload = np.dtype(fields)
         """The payload as pymavlink packs it before trimming (packed, little-endian)."""
         self.size = self.payload.itemsize

@@ -179,9 +179,9 @@ class EmbeddedSitl:
         past that the simulator's system ids wrap (vehicle ``i`` is system id
         ``(i - 1) % 250 + 1``) and its own ports tell them apart, so the ground station's
         vehicle id is ``network * 256 + system id``."""
+        first, n = self.base_port, SYSIDS_PER_NETWORK
         return [
-            f"udpout:127.0.0.1:{self.base_port + a}-{self.base_port + min(a + n, self.count) - 1}"
-            for n in (SYSIDS_PER_NETWORK,)
+            f"udpout:127.0.0.1:{first + a}-{first + min(a + n, self.count) - 1}"
             for a in range(0, self.count, n)
         ]
 

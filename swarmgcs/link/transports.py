@@ -138,6 +138,17 @@ class Connection:
         if msgs:
             self.sink(peer, msgs)
 
+    def _write_to(self, t: asyncio.Transport | None, data: bytes) -> None:
+        """Write to a stream transport (counted, tapped); a closed one is a send error."""
+        if t is None or t.is_closing():
+            self.send_errors += 1
+            return
+        t.write(data)
+        self.bytes_out += len(data)
+        if self.taps:
+            for tap in self.taps:
+                tap(data)
+
     def close(self) -> None:
         self.closed = True
 
@@ -328,15 +339,7 @@ class TcpConnection(_StreamConnection, asyncio.Protocol):
         self._lost.set()
 
     def write(self, data: bytes, addr: Any = None) -> None:
-        t = self._transport
-        if t is None or t.is_closing():
-            self.send_errors += 1
-            return
-        t.write(data)
-        self.bytes_out += len(data)
-        if self.taps:
-            for tap in self.taps:
-                tap(data)
+        self._write_to(self._transport, data)
 
     def close(self) -> None:
         super().close()
@@ -371,15 +374,7 @@ class TcpServerConnection(Connection):
 
     def write(self, data: bytes, addr: Any = None) -> None:
         client = self._clients.get(addr)
-        t = client.transport if client is not None else None
-        if t is None or t.is_closing():
-            self.send_errors += 1
-            return
-        t.write(data)
-        self.bytes_out += len(data)
-        if self.taps:
-            for tap in self.taps:
-                tap(data)
+        self._write_to(client.transport if client is not None else None, data)
 
     @property
     def backlog(self) -> int:
