@@ -345,8 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
         default="ardupilot",
         help="every vehicle's personality: ardupilot (ArduCopter 4.5: GUIDED, RTL, LAND, "
         "FS_GCS_*, C-cast parameters) or px4 (PX4 1.15: main/sub custom modes, AUTO.TAKEOFF "
-        "with MIS_TAKEOFF_ALT, OFFBOARD after > 2 Hz setpoints and COM_OF_LOSS_T/"
-        "COM_OBL_RC_ACT, NAV_DLL_ACT, bytewise PX4 parameters) (default %(default)s)",
+        "with MIS_TAKEOFF_ALT, OFFBOARD while setpoints stream (COM_OF_LOSS_T, COM_OBL_RC_ACT), "
+        "NAV_DLL_ACT, bytewise PX4 parameters) (default %(default)s)",
     )
     p.add_argument(
         "--autopilot-of",

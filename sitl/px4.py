@@ -32,9 +32,11 @@ What follows PX4's source (v1.15/main):
 * OFFBOARD (``mavlink_receiver.cpp``, ``HealthAndArmingChecks/checks/offboardCheck.cpp``,
   ``failsafe/failsafe.cpp``): SET_POSITION_TARGET_LOCAL_NED / _GLOBAL_INT addressed to the
   vehicle are the offboard signal; they are flown only in OFFBOARD (the ArduPilot guided
-  path, :mod:`sitl.guided`). Entering OFFBOARD armed needs the signal (here: the last two
-  setpoints less than 0.5 s apart and the last one less than 0.5 s old, i.e. faster than
-  2 Hz). Without a setpoint for COM_OF_LOSS_T s the vehicle takes COM_OBL_RC_ACT's action
+  path, :mod:`sitl.guided`). Entering OFFBOARD armed needs the signal: as offboardCheck.cpp
+  has it, a setpoint less than COM_OF_LOSS_T s old (PX4's user guide asks for a stream
+  faster than 2 Hz; the check itself accepts one recent setpoint, and MAVSDK's Offboard
+  plugin relies on that: one setpoint, then start). Without a setpoint for COM_OF_LOSS_T s
+  the vehicle takes COM_OBL_RC_ACT's action
   (checkModeFallback): 0 Position, 1 Altitude, 2 Stabilized all need manual control, which
   this SITL never has, so they end in Return (as PX4's fallback chain does); 3 Return,
   4 Land, 5 Hold, 6 Terminate and 7 Disarm (motors off). The user still intends OFFBOARD:
@@ -93,8 +95,6 @@ WARNING = M.MAV_SEVERITY_WARNING
 
 FORCE_MAGIC = 21196
 """param2 of ARM_DISARM that forces (PX4: a disarm in the air; a GCS arm is always checked)."""
-OFFBOARD_RATE_S = 0.5
-"""s: setpoints must come faster than 2 Hz before OFFBOARD is accepted."""
 FLIGHT_SW_VERSION = (1 << 24) | (15 << 16) | (4 << 8) | M.FIRMWARE_VERSION_TYPE_OFFICIAL
 """Reported as PX4 v1.15.4 (major << 24 | minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE)."""
 CAPABILITIES = (
@@ -435,13 +435,10 @@ class Px4:
         return None
 
     def offboard_signal(self, i: int) -> bool:
-        """Setpoints are arriving faster than 2 Hz (the last two within 0.5 s, the last one
-        less than 0.5 s ago)."""
+        """The offboard signal is there: the last setpoint is less than COM_OF_LOSS_T s old
+        (offboardCheck.cpp's ``data_is_recent``)."""
         vs = self.states
-        now = self.fleet.now
-        return (now - vs.px4_sp_last[i] <= OFFBOARD_RATE_S) and (
-            vs.px4_sp_last[i] - vs.px4_sp_prev[i] <= OFFBOARD_RATE_S
-        )
+        return self.fleet.now - vs.px4_sp_last[i] < vs.params["COM_OF_LOSS_T"][i]
 
     def request_mode(self, i: int, mode: Px4Mode) -> int:
         """A mode change the user asked for (UserModeIntention::change) -> MAV_RESULT."""
@@ -669,7 +666,6 @@ class Px4:
         """An offboard setpoint reached vehicle i: the signal's clock; armed on the ground
         in OFFBOARD, the motors spin up so the setpoint can lift it."""
         vs = self.states
-        vs.px4_sp_prev[i] = vs.px4_sp_last[i]
         vs.px4_sp_last[i] = self.fleet.now
         if vs.px4_mode[i] == _OFFBOARD and vs.armed[i] and vs.landed_state[i] == _ON_GROUND:
             self.fleet.launch(i)

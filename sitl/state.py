@@ -142,8 +142,6 @@ class VehicleStates:
     MIS_TAKEOFF_ALT above home)."""
     px4_sp_last: np.ndarray
     """(N,) s: PX4 vehicles: when the last offboard setpoint arrived (-inf: never)."""
-    px4_sp_prev: np.ndarray
-    """(N,) s: PX4 vehicles: when the one before it arrived (-inf: never)."""
     px4_offboard_fallback: np.ndarray
     """(N,) bool: PX4 vehicles: left OFFBOARD for COM_OBL_RC_ACT's action while the user
     still intends OFFBOARD (it returns when the setpoints do)."""
@@ -210,7 +208,6 @@ class VehicleStates:
             px4_after_disarm=np.zeros(n, dtype=np.int64),
             px4_takeoff_amsl=np.full(n, np.nan),
             px4_sp_last=np.full(n, -np.inf),
-            px4_sp_prev=np.full(n, -np.inf),
             px4_offboard_fallback=np.zeros(n, dtype=bool),
             px4_failsafe_at=np.full(n, np.inf),
             px4_failsafe_mode=np.zeros(n, dtype=np.int64),

@@ -339,6 +339,22 @@ def test_offboard_refused_before_setpoints_accepted_after_and_left_on_loss():
     assert rig.mode_seen() is Px4Mode.AUTO_LOITER
 
 
+def test_offboard_accepted_after_one_recent_setpoint_refused_after_a_stale_one():
+    """offboardCheck.cpp: the signal is a setpoint less than COM_OF_LOSS_T (1 s) old, so
+    one setpoint then DO_SET_MODE (what MAVSDK's Offboard plugin does) enters OFFBOARD."""
+    rig = Rig(2)
+    for i in (0, 1):
+        rig.take_off(i, 10.0)
+    here = rig.world.position_enu[0]
+    rig.setpoint_local(0, here[1], here[0], -here[2])
+    rig.run(0.2)
+    assert rig.set_mode(0, Px4Mode.OFFBOARD) == ACCEPTED
+    here = rig.world.position_enu[1]
+    rig.setpoint_local(1, here[1], here[0], -here[2])
+    rig.run(1.1)  # older than COM_OF_LOSS_T
+    assert rig.set_mode(1, Px4Mode.OFFBOARD) == TEMPORARILY_REJECTED
+
+
 def test_offboard_loss_default_action_is_return_without_rc():
     rig = Rig(1)
     rig.take_off(0, 10.0)
