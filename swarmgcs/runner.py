@@ -35,7 +35,7 @@ from swarmgcs.clock import Pacer, RealTimeMeter, SimulatorClock
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
 from swarmgcs.link.autopilots import AutopilotFamily
-from swarmgcs.link.commands import REASON_SEVERITY, CommandError, MavResult
+from swarmgcs.link.commands import REASON_SEVERITY, CommandError, CommandTimeout, MavResult
 from swarmgcs.link.fleet import FleetError, FleetResult, error_reason
 from swarmgcs.link.gcs import EventKind, GroundStation, LinkEvent
 from swarmgcs.link.modes import ModeIntent
@@ -618,13 +618,17 @@ class Runner:
         """NAV_TAKEOFF to every vehicle. One refused with FAILED (ArduPilot) or
         TEMPORARILY_REJECTED (PX4's word for the same) may have disarmed while others were
         still arming (ArduCopter disarms after DISARM_DELAY, 10 s, on the ground): it is
-        armed again and asked once more."""
+        armed again and asked once more. So is one that never answered and now shows
+        disarmed: over a lossy radio every copy may have been lost until it disarmed
+        itself, and the FAILED answers to the later copies too."""
         fleet = self.gcs.fleet
         res = await fleet.takeoff(altitude, ids, check=False)
+        t = self.gcs.table
         again = [
             s
             for s, e in res.errors.items()
-            if isinstance(e, CommandError) and e.result in _REFUSED_FOR_NOW
+            if (isinstance(e, CommandError) and e.result in _REFUSED_FOR_NOW)
+            or (isinstance(e, CommandTimeout) and not t.armed[t.row_of(s)])
         ]
         # PX4 accepts NAV_TAKEOFF disarmed and waits for the arm: one that disarmed itself
         # (COM_DISARM_PRFLT) before the command is armed again; armed, it is a no-op
@@ -639,7 +643,11 @@ class Runner:
                 )
         if not again:
             return res
-        self.emit("rearm", f"take-off refused by {compact_ids(again)}: arming again", sysids=again)
+        self.emit(
+            "rearm",
+            f"take-off refused by {compact_ids(again)} (or unanswered, now disarmed): arming again",
+            sysids=again,
+        )
         armed = await fleet.arm(again, check=False)
         retry = await fleet.takeoff(altitude, armed.succeeded, check=False)
         errors = {s: e for s, e in res.errors.items() if s not in retry.returned}

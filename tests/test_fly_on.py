@@ -112,3 +112,76 @@ def test_fewer_vehicles_than_expected_fly_only_if_min_vehicles_allow(capsys):
     assert "4 of 5 vehicles ready; missing 5; flying with them" in err
     with pytest.raises(fly_mod.FlyError, match=r"missing 5 \(\[swarm\] min_vehicles is 5\)"):
         run_virtual(ready(5), timeout=120)
+
+
+TAKEOFF_ONLY = """
+name = "takeoff-lost"
+[sitl]
+count = 3
+home = [47.397742, 8.545594, 488.0]
+layout = "grid"
+spread = 10.0
+seed = 3
+[[stage]]
+kind = "takeoff"
+altitude = 5.0
+timeout = 40.0
+[[stage]]
+kind = "land"
+timeout = 60.0
+"""
+
+
+def test_a_vehicle_that_disarms_itself_before_any_take_off_copy_arrives_is_armed_again(
+    tmp_path,
+):
+    """Over a lossy radio every NAV_TAKEOFF copy to one vehicle may be lost for longer
+    than ArduCopter's DISARM_DELAY (10 s): it disarms itself on the ground and never
+    answers (CI saw this at 30 % bursty loss: "no COMMAND_ACK for NAV_TAKEOFF after 10
+    attempt(s) in 20 s", the mission ended). Now the runner sees it disarmed, arms it
+    again and asks once more; the mission flies with all three."""
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    path = tmp_path / "takeoff_lost.toml"
+    path.write_text(TAKEOFF_ONLY)
+    m = mission_mod.load(path)
+    sim = InProcessSitl.for_mission(m)
+    victim, window = 1, 25.0  # vehicle index (system id 2); s of sim time (> the budget)
+    parser = mav.MAVLink(None)
+    parser.robust_parsing = True
+    dropped: list[float] = []
+    disarmed_meanwhile: list[float] = []  # a copy dropped while it was disarmed
+    receive = sim.link.receive
+
+    def lossy(data: bytes, i: int) -> None:
+        if i == victim:
+            msgs = parser.parse_buffer(data) or []
+            takeoff = any(
+                x.get_type() == "COMMAND_LONG" and x.command == mav.MAV_CMD_NAV_TAKEOFF
+                for x in msgs
+            )
+            now = sim.fleet.now
+            if takeoff and (not dropped or now - dropped[0] < window):
+                dropped.append(now)
+                if not sim.fleet.armed[victim]:
+                    disarmed_meanwhile.append(now)
+                return
+        receive(data, i)
+
+    sim.link.receive = lossy
+
+    async def go():
+        async with GroundStation(origin=m.sitl.home) as gcs, flying(sim, gcs):
+            ids = await gcs.wait_ready(count=3, timeout=30.0, min_fix=3)
+            out = io.StringIO()
+            summary = await Runner(m, gcs, ids, out=out).run()
+            return summary, out.getvalue()
+
+    summary, said = run_virtual(go(), timeout=300)
+    assert len(dropped) >= 5 and dropped[-1] - dropped[0] > 15.0  # the first command's copies
+    assert disarmed_meanwhile, "the victim never disarmed itself while its copies were lost"
+    assert "take-off refused by 2 (or unanswered, now disarmed): arming again" in said, said
+    assert summary["result"] == "ok", said[-3000:]
+    assert [s["completed"] for s in summary["stages"]] == [True, True]
+    assert summary["landed"] == 3
+    assert not summary.get("dropped"), summary.get("dropped")
