@@ -246,6 +246,27 @@ def test_commands_whose_acks_are_lost_are_done_by_the_vehicles_state():
     run(_lost_acks())
 
 
+async def _climb_seen_without_heartbeats() -> None:
+    fleet = FakeFleet.make(1)
+    ports = await fleet.serve_each()
+    (v,) = fleet.vehicles
+    v.drop_acks[mav.MAV_CMD_NAV_TAKEOFF] = 99
+    async with fleet, GroundStation(udpout_urls(ports), origin=ORIGIN) as gcs:
+        await gcs.wait_ready(count=1, timeout=5)
+        await gcs.set_mode(1, "GUIDED")
+        v.heartbeat_period = v._next_hb = 1e12  # from here on every HEARTBEAT is lost
+        await gcs.arm(1)  # its ACK says so
+        assert not gcs.table.armed[gcs.table.row_of(1)]  # no HEARTBEAT has shown it
+        res = await gcs.takeoff(1, 5.0)
+        assert isinstance(res, Confirmed) and v.z >= 1.0
+
+
+def test_a_take_off_seen_in_the_air_is_done_though_no_heartbeat_showed_it_armed():
+    """At 30 % bursty loss 7 s of a vehicle's HEARTBEATs were lost while it climbed to
+    10 m and its take-off ACK too: its position alone shows the take-off worked."""
+    run(_climb_seen_without_heartbeats())
+
+
 async def _fleet_partial_failure() -> None:
     fleet = FakeFleet.make(5)
     ports = await fleet.serve_each()

@@ -108,14 +108,18 @@ class Commander:
         return lambda: st["last_heartbeat"][r] > since and bool(st["armed"][r]) is armed
 
     def _climbing(self, sysid: int, altitude: float) -> Callable[[], bool]:
-        """Armed, and a position since now shows it climbing or in the air: up a metre (or
-        half the take-off altitude) or rising faster than 0.3 m/s."""
+        """A position since now shows it in the air (up a metre, or half the take-off
+        altitude), or armed and rising faster than 0.3 m/s. Up in the air needs no armed
+        bit: over a lossy radio the HEARTBEATs saying so may all be lost while it climbs
+        (seen: 7 s of them at 30 % bursty loss, the vehicle at 10 m meanwhile)."""
         r, st, since = self._row(sysid), self.table.store, self.clock.now()
         up = min(1.0, 0.5 * altitude)
         return lambda: (
-            bool(st["armed"][r])
-            and st["last_position"][r] > since
-            and (st["alt_rel"][r] >= up or st["velocities_enu"][r, 2] > 0.3)
+            st["last_position"][r] > since
+            and (
+                st["alt_rel"][r] >= up
+                or (bool(st["armed"][r]) and st["velocities_enu"][r, 2] > 0.3)
+            )
         )
 
     def _row(self, sysid: int) -> int:
