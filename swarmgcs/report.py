@@ -9,6 +9,11 @@ Reads only what swarmgcs.flightlog wrote. The figures follow the seed paper:
     formation_error.png     RMS and maximum formation error against time
     min_separation.png      the smallest distance between two vehicles against time
     altitude.png            every vehicle's altitude against time
+
+Above :data:`LABEL_MAX` vehicles the figures drop the per-vehicle id labels (the ids
+are in the log and the summary), shrink the markers, draw the paths as one line
+collection each, and show the altitudes as the swarm's median, 5-95 % band and
+min-max envelope instead of one line per vehicle, so a 2,000-vehicle flight still reads.
 """
 
 from __future__ import annotations
@@ -37,7 +42,31 @@ def _stage_rows(rec: Record) -> dict[int, np.ndarray]:
     return {int(s): np.flatnonzero(stage == s) for s in np.unique(stage[np.isfinite(stage)])}
 
 
+LABEL_MAX = 100
+"""Vehicles: above this many the figures carry no per-vehicle id labels."""
+PATH_POINTS = 400
+"""Points kept per flown path in transition_paths.png (the record is thinned evenly)."""
+
+
+def labels_shown(n: int) -> bool:
+    """Whether a figure of ``n`` vehicles labels each with its id."""
+    return n <= LABEL_MAX
+
+
+def _marker(n: int, size: float) -> float:
+    """A scatter marker's area (pt^2) for ``n`` vehicles: ``size`` up to LABEL_MAX,
+    then shrinking with the spacing of n points on a plan (1/sqrt(n)), at least 1."""
+    return size if n <= LABEL_MAX else max(1.0, size * (LABEL_MAX / n) ** 0.5)
+
+
+def _side(n: int) -> float:
+    """in: the side of a square plan-view figure for ``n`` vehicles."""
+    return 6.0 if n <= 250 else 9.0
+
+
 def _ids(ax, xy: np.ndarray, ids: list[int]) -> None:
+    if not labels_shown(len(ids)):
+        return
     for (x, y), i in zip(xy, ids, strict=True):
         if np.isfinite(x):
             ax.annotate(str(i), (x, y), textcoords="offset points", xytext=(3, 3), fontsize=7)
@@ -54,6 +83,8 @@ def _square(ax, title: str) -> None:
 def write_figures(directory: Path) -> list[Path]:
     """Write the PNG figures of one flight; returns their paths."""
     plt = _pyplot()
+    from matplotlib.collections import LineCollection
+
     directory = Path(directory)
     rec = read_record(directory)
     if rec.scalars["t"].size == 0:
@@ -73,10 +104,12 @@ def write_figures(directory: Path) -> list[Path]:
         plt.close(fig)
         out.append(path)
 
-    fig, ax = plt.subplots(figsize=(6, 6))
-    ax.scatter(pos[0, :, 0], pos[0, :, 1], s=18)
+    n = len(ids)
+    side = _side(n)
+    fig, ax = plt.subplots(figsize=(side, side))
+    ax.scatter(pos[0, :, 0], pos[0, :, 1], s=_marker(n, 18))
     _ids(ax, pos[0, :, :2], ids)
-    _square(ax, "Initial positions")
+    _square(ax, f"Initial positions ({n} vehicles)")
     save(fig, "initial_positions.png")
 
     formation_stages = [i for i, k in enumerate(kinds) if k == "formation" and i in rows]
@@ -84,27 +117,33 @@ def write_figures(directory: Path) -> list[Path]:
         r = rows[s]
         start, end, g = pos[r[0]], pos[r[-1]], goal[r[0]]
         if order == 0:
-            fig, ax = plt.subplots(figsize=(6, 6))
-            for a, b in zip(start, g, strict=True):
-                ax.plot([a[0], b[0]], [a[1], b[1]], "-", lw=0.8, color="tab:blue")
-            ax.scatter(start[:, 0], start[:, 1], s=12, label="start")
-            ax.scatter(g[:, 0], g[:, 1], s=18, marker="x", color="k", label="goal")
+            fig, ax = plt.subplots(figsize=(side, side))
+            segments = np.stack([start[:, :2], g[:, :2]], axis=1)
+            ax.add_collection(LineCollection(segments, lw=0.8 if n <= LABEL_MAX else 0.3))
+            ax.scatter(start[:, 0], start[:, 1], s=_marker(n, 12), label="start")
+            ax.scatter(g[:, 0], g[:, 1], s=_marker(n, 18), marker="x", color="k", label="goal")
             _ids(ax, start[:, :2], ids)
             ax.legend(fontsize=8)
             _square(ax, f"Assigned paths to '{names[s]}'")
             save(fig, "assigned_paths.png")
         else:
-            fig, ax = plt.subplots(figsize=(6, 6))
-            for v in range(pos.shape[1]):
-                ax.plot(pos[r, v, 0], pos[r, v, 1], lw=0.8)
-            ax.scatter(g[:, 0], g[:, 1], s=18, marker="x", color="k", label="goal")
+            fig, ax = plt.subplots(figsize=(side, side))
+            keep = r[:: max(1, len(r) // PATH_POINTS)]
+            paths = np.swapaxes(pos[keep, :, :2], 0, 1)  # (N, points, 2)
+            colours = plt.get_cmap("tab10")(np.arange(n) % 10)
+            ax.add_collection(
+                LineCollection(paths, lw=0.8 if n <= LABEL_MAX else 0.3, colors=colours)
+            )
+            ax.scatter(g[:, 0], g[:, 1], s=_marker(n, 18), marker="x", color="k", label="goal")
             _ids(ax, end[:, :2], ids)
             ax.legend(fontsize=8)
             _square(ax, f"Transition to '{names[s]}': paths flown")
             save(fig, "transition_paths.png")
-        fig, ax = plt.subplots(figsize=(6, 6))
-        ax.scatter(g[:, 0], g[:, 1], s=60, facecolors="none", edgecolors="k", label="goal")
-        ax.scatter(end[:, 0], end[:, 1], s=14, color="tab:red", label="vehicle")
+        fig, ax = plt.subplots(figsize=(side, side))
+        ax.scatter(
+            g[:, 0], g[:, 1], s=_marker(n, 60), facecolors="none", edgecolors="k", label="goal"
+        )
+        ax.scatter(end[:, 0], end[:, 1], s=_marker(n, 14), color="tab:red", label="vehicle")
         _ids(ax, end[:, :2], ids)
         ax.legend(fontsize=8)
         _square(ax, f"Achieved formation '{names[s]}'")
@@ -135,13 +174,28 @@ def write_figures(directory: Path) -> list[Path]:
     save(fig, "min_separation.png")
 
     fig, ax = plt.subplots(figsize=(8, 4))
-    ax.plot(t, pos[:, :, 2], lw=0.7)
+    if n <= LABEL_MAX:
+        ax.plot(t, pos[:, :, 2], lw=0.7)
+    else:
+        _altitude_band(ax, t, pos[:, :, 2])
     ax.set_xlabel("time (s)")
     ax.set_ylabel("altitude (m)")
     ax.grid(True, alpha=0.3)
     stage_lines(ax)
     save(fig, "altitude.png")
     return out
+
+
+def _altitude_band(ax, t: np.ndarray, z: np.ndarray) -> None:
+    """The swarm's altitudes (T, N) as a median line, a 5-95 % band and a min-max
+    envelope (vehicles with no position at a tick are left out of it)."""
+    ok = np.isfinite(z).any(axis=1)
+    t, z = t[ok], z[ok]
+    lo, p5, med, p95, hi = np.nanpercentile(z, [0, 5, 50, 95, 100], axis=1)
+    ax.fill_between(t, lo, hi, color="tab:blue", alpha=0.15, lw=0, label="min-max")
+    ax.fill_between(t, p5, p95, color="tab:blue", alpha=0.35, lw=0, label="5-95 %")
+    ax.plot(t, med, color="tab:blue", lw=1.0, label="median")
+    ax.legend(fontsize=8, loc="lower right")
 
 
 def summary_table(summary: dict) -> str:

@@ -101,3 +101,37 @@ def test_report_on_a_directory_that_is_not_a_log(tmp_path):
     assert out.returncode == 2
     assert out.stderr.strip().count("\n") == 0 and "not a flight log" in out.stderr
     assert "Traceback" not in out.stderr
+
+
+def test_a_large_swarms_report_has_no_id_labels_and_every_figure(tmp_path, monkeypatch):
+    """Above LABEL_MAX vehicles no figure labels each vehicle (at 2,000 the labels made
+    the report take 131 s and the plans unreadable; now 3.9 s: see the note of issue 15),
+    the altitudes are a band, and every figure is still drawn and not blank."""
+    from matplotlib.axes import Axes
+    from matplotlib.image import imread
+
+    from swarmgcs import report
+
+    labels = []
+    annotate = Axes.annotate
+
+    def counting(self, *a, **k):
+        labels.append(a[0] if a else "")
+        return annotate(self, *a, **k)
+
+    monkeypatch.setattr(Axes, "annotate", counting)
+    small = tmp_path / "small"
+    _fake_flight(small, n=6)
+    report.write_figures(small)
+    assert len(labels) == 6 * 5  # ids on the initial, assigned, two formations, transition
+    labels.clear()
+    n = report.LABEL_MAX + 50
+    big = tmp_path / "big"
+    _fake_flight(big, n=n)
+    figures = report.write_figures(big)
+    assert labels == []
+    assert len(figures) == 8
+    for path in figures:
+        assert imread(path).std() > 0.01, f"{path.name} is blank"
+    assert report.labels_shown(report.LABEL_MAX) and not report.labels_shown(2000)
+    assert report._marker(2000, 18) < report._marker(n, 18) < 18
