@@ -355,6 +355,11 @@ class Safety:
     on_lost: str = field(default="continue", metadata={"choices": ("continue", "land", "rtl")})
     """A vehicle lost in flight: ``continue`` re-assigns the others and flies on (the lost
     vehicle's own failsafe acts), ``land`` or ``rtl`` ends the mission for all."""
+    on_regained: str = field(default="land", metadata={"choices": ("land", "rejoin")})
+    """A lost vehicle heard again while still in the air: ``land`` it where it is (its own
+    failsafe has usually switched it to LAND already; it stays out of the formation) or
+    ``rejoin`` (put back in the guided mode and re-assigned, in a formation stage; in any
+    other stage it is landed). Heard again on the ground, it is marked landed."""
     on_timeout: str = field(default="land", metadata={"choices": ("land", "rtl", "continue")})
     """A stage that does not complete in its timeout: land all, RTL all, or go on."""
     end: str = field(default="land", metadata={"choices": ("land", "rtl")})

@@ -169,6 +169,9 @@ class Runner:
         self.landed_ids: set[int] = set()
         """Vehicles out of the mission: taken out by the operator (landed, RTL, disarmed)
         or dropped because they did not answer a command (``dropped``)."""
+        self._awaiting: set[int] = set()
+        """Vehicles found lost and not yet settled: out of the mission until, heard again,
+        ``[safety] on_regained`` has decided (landed, or back in the guided mode)."""
         self.dropped: dict[int, str] = {}
         """Vehicle id -> why it was left out of the mission (a command it never did)."""
         self._ids_set = set(self.sysids)
@@ -257,10 +260,11 @@ class Runner:
         return control.predict_positions(self.positions(), self.velocities(), age, PREDICT_MAX_S)
 
     def in_mission(self) -> np.ndarray:
-        """(N,) bool: vehicles still flown by the law (not lost, not degraded, not out)."""
+        """(N,) bool: vehicles still flown by the law (not lost, not degraded, not out, and
+        not lost earlier with its comeback still unsettled)."""
         out = ~self.lost_mask() & ~self.degraded_mask()
-        if self.landed_ids:
-            out &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids))
+        if self.landed_ids or self._awaiting:
+            out &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids | self._awaiting))
         return out
 
     def keep_outs(self) -> obstacles.KeepOut:
@@ -286,9 +290,11 @@ class Runner:
             margin_m=s.lost_keepout_margin_m,
         )
 
-    def _note_lost(self) -> None:
+    def _note_lost(self, act: bool = True) -> None:
         """Once a second: remember when and where each vehicle was last heard the first time
-        it is lost, and say when a lost one is heard again."""
+        it is lost (it stays out of the mission until its comeback is settled), and when a
+        lost one is heard again, settle it by ``[safety] on_regained`` (``act``; at the
+        mission's end it is only noted)."""
         lost = self.lost_mask()
         t = self.gcs.table
         for k in np.flatnonzero(lost).tolist():
@@ -304,20 +310,93 @@ class Runner:
                 "alt_m": round(float(t.alt_msl[r]), 2),
                 "enu_m": [round(float(x), 2) for x in enu],
                 "heard_again": False,
+                "outcome": None,
             }
+            self._awaiting.add(sysid)
             self.emit(
                 "lost",
                 f"vehicle {sysid} lost: last heard at {self.lost_log[sysid]['last_heard_s']:.1f} s"
                 f" at E {enu[0]:.1f} N {enu[1]:.1f} U {enu[2]:.1f} m; the others keep clear of"
                 " it and the column below it",
                 sysid=sysid,
-                **{k2: v for k2, v in self.lost_log[sysid].items() if k2 != "heard_again"},
+                **{
+                    k2: v
+                    for k2, v in self.lost_log[sysid].items()
+                    if k2 not in ("heard_again", "outcome")
+                },
             )
         for k, sysid in enumerate(self.sysids):
             entry = self.lost_log.get(sysid)
             if entry is not None and not entry["heard_again"] and not lost[k]:
                 entry["heard_again"] = True
-                self.emit("regained", f"vehicle {sysid} heard again", sysid=sysid)
+                if act:
+                    self._regained(k, sysid)
+                else:
+                    self.emit("regained", f"vehicle {sysid} heard again", sysid=sysid)
+
+    def _regained(self, k: int, sysid: int) -> None:
+        """A lost vehicle heard again: on the ground it is marked landed; in the air it is
+        landed, or with ``[safety] on_regained = "rejoin"`` in a formation stage put back in
+        the guided mode and re-assigned (landed if that fails)."""
+        entry = self.lost_log[sysid]
+        t = self.gcs.table
+        r = self.rows[k]
+        alt = float(t.alt_rel[r])
+        if not (bool(t.armed[r]) and alt > AIRBORNE_Z_M):
+            entry["outcome"] = "landed"
+            self._settle(sysid, out=True)
+            self.emit(
+                "regained",
+                f"vehicle {sysid} heard again, on the ground: marked landed",
+                sysid=sysid,
+                outcome=entry["outcome"],
+            )
+            return
+        stage = (
+            self.mission.stages[self.status.stage_index] if self.status.stage_index >= 0 else None
+        )
+        if self.mission.safety.on_regained == "rejoin" and isinstance(stage, FormationStage):
+            entry["outcome"] = "rejoining"
+            self.emit(
+                "regained",
+                f"vehicle {sysid} heard again at {alt:.1f} m: rejoining ([safety] on_regained)",
+                sysid=sysid,
+                outcome=entry["outcome"],
+            )
+            self._background(self._rejoin(sysid))
+            return
+        entry["outcome"] = "landed where heard again"
+        self._settle(sysid, out=True)
+        self.gcs.stop_setpoints([sysid])
+        self.emit(
+            "regained",
+            f"vehicle {sysid} heard again at {alt:.1f} m: landing it where it is, out of the "
+            "formation ([safety] on_regained)",
+            sysid=sysid,
+            outcome=entry["outcome"],
+        )
+        self._background(self.gcs.fleet.land([sysid], check=False))
+
+    def _settle(self, sysid: int, *, out: bool) -> None:
+        """A lost vehicle's comeback is settled: out of the mission for good, or back in."""
+        if out:
+            self.landed_ids.add(sysid)
+        self._awaiting.discard(sysid)
+
+    async def _rejoin(self, sysid: int) -> FleetResult:
+        """Back in the guided mode (its failsafe may have switched it to LAND), then in the
+        mission: the formation re-assigns it at its next tick. Landed if that fails."""
+        res = await self.gcs.fleet.set_mode(ModeIntent.GUIDED, [sysid], check=False)
+        entry = self.lost_log[sysid]
+        if res.failed:
+            entry["outcome"] = f"landed: could not rejoin: {grouped_lines(res.reasons())}"
+            self._settle(sysid, out=True)
+            self.emit("regained", f"vehicle {sysid}: {entry['outcome']}", sysid=sysid)
+            return await self.gcs.fleet.land([sysid], check=False)
+        entry["outcome"] = "rejoined"
+        self._settle(sysid, out=False)
+        self.emit("rejoin", f"vehicle {sysid} back in the guided mode: rejoining the formation")
+        return res
 
     def hold_all(self, mask: np.ndarray | None = None) -> None:
         ids = np.asarray(self.sysids)
@@ -383,7 +462,7 @@ class Runner:
             await self._bring_down(self.mission.safety.end)
         for task in list(self._tasks):  # nothing of the mission outlives it
             task.cancel()
-        self._note_lost()  # lost since the last progress line
+        self._note_lost(act=False)  # lost since the last progress line
         landed = self._landed_count()
         all_done = len(self.results) == len(self.mission.stages) and all(
             r.completed for r in self.results
@@ -817,12 +896,18 @@ class Runner:
                 if gone and self.mission.safety.on_lost != "continue":
                     raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
                 out = ids[left & taken].tolist()
+                joined = ids[active & ~members].tolist()
+                what = "; ".join(
+                    f"{label} {compact_ids(group)}"
+                    for label, group in (("lost or out:", gone + out), ("back:", joined))
+                    if group
+                )
                 self.emit(
                     "reassign",
-                    f"vehicles {gone + out} lost or out: re-assigning the other "
-                    f"{int(active.sum())}",
+                    f"vehicles {what}: re-assigning {int(active.sum())}",
                     lost=gone,
                     out=out,
+                    joined=joined,
                 )
                 members, goals_of, starts = self._assign(spec, active)
             p = self.positions()
