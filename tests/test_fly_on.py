@@ -180,7 +180,7 @@ def test_a_vehicle_that_disarms_itself_before_any_take_off_copy_arrives_is_armed
     summary, said = run_virtual(go(), timeout=300)
     assert len(dropped) >= 5 and dropped[-1] - dropped[0] > 15.0  # the first command's copies
     assert disarmed_meanwhile, "the victim never disarmed itself while its copies were lost"
-    assert "take-off refused by 2 (or unanswered, now disarmed): arming again" in said, said
+    assert "take-off refused by 2 (or never answered and now disarmed): arming again" in said, said
     assert summary["result"] == "ok", said[-3000:]
     assert [s["completed"] for s in summary["stages"]] == [True, True]
     assert summary["landed"] == 3
