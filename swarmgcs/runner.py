@@ -724,7 +724,8 @@ class Runner:
             return res
         self.emit(
             "rearm",
-            f"take-off refused by {compact_ids(again)} (or never answered and now disarmed): arming again",
+            f"take-off refused by {compact_ids(again)} (or never answered and now disarmed): "
+            "arming again",
             sysids=again,
         )
         armed = await fleet.arm(again, check=False)
