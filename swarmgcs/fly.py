@@ -14,12 +14,14 @@ import argparse
 import asyncio
 import datetime as dt
 import math
+import shutil
 import signal
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from swarmgcs import flightlog
 from swarmgcs import mission as mission_mod
 from swarmgcs.clock import MissionClock, SimulatorClock
 from swarmgcs.flightlog import FlightLog
@@ -425,6 +427,23 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
         print(f"{PROG}: {len(ids)} vehicles ready: {compact_ids(ids)}")
         print(f"{PROG}: {mission_mod.describe_budget(len(ids), m.law.T, key is not None)}")
         frame = gcs.origin
+        loop = asyncio.get_running_loop()
+        est = log_plan(m, len(ids), plan.rates, signed=key is not None)
+        for line in describe_log(m, est, log_dir, _free_bytes(log_dir)):
+            print(f"{PROG}: {line}", file=sys.stderr if line.startswith("warning") else sys.stdout)
+        runner: Runner | None = None
+
+        def on_log_warning(text: str, fields: dict) -> None:  # from the log's writer thread
+            def say() -> None:
+                if runner is not None:
+                    runner.emit("warning", text, **fields)  # the log, the TUI, the terminal
+                else:
+                    print(f"{PROG}: warning: {text}", file=sys.stderr, flush=True)
+
+            loop.call_soon_threadsafe(say)
+
+        # the tlog's stamps are wall time: at a speed-up its telemetry comes that much faster
+        wall_rate = est.telemetry_rate * speedup if est.telemetry_rate else None
         log = FlightLog(
             log_dir,
             ids,
@@ -432,10 +451,16 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
             mission_name=m.name,
             stage_names=[s.name for s in m.stages],
             stage_kinds=[s.kind for s in m.stages],
+            telemetry_rate=wall_rate,
+            record_rate=m.log.record_rate,
+            compress=m.log.compress,
+            gcs_system_id=m.swarm.gcs_system_id,
+            free_bytes=_free_bytes,
+            warn_free_bytes=int(m.log.warn_free_gb * 1e9),
+            on_warning=on_log_warning,
         )
         gcs.add_tap(log.tlog)
         runner = Runner(m, gcs, ids, log=log)
-        loop = asyncio.get_running_loop()
 
         def on_signal() -> None:
             nonlocal interrupted
@@ -466,6 +491,8 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
             log.close(locals().get("summary"))
+            if runner is not None:
+                print(f"{PROG}: {describe_log_written(log, runner.now(), est)}")
     from swarmgcs import report
 
     print(report.summary_table(summary))
@@ -479,6 +506,87 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
     if interrupted:
         return 130
     return exit_code(summary)
+
+
+def _free_bytes(directory: Path) -> int:
+    """Bytes free on the disk that holds ``directory``."""
+    return shutil.disk_usage(directory).free
+
+
+def log_plan(
+    m: mission_mod.Mission, n: int, stream_rates: dict[str, float], signed: bool = False
+) -> flightlog.LogEstimate:
+    """The flight log's estimate for ``n`` vehicles of mission ``m`` with the telemetry
+    asked (``stream_rates``): the telemetry rate its [log] asks, or the highest that fits
+    [log] max_gb_per_hour."""
+    return flightlog.plan(
+        n,
+        m.law.T,
+        stream_rates,
+        telemetry_rate=m.log.telemetry_rate,
+        max_bytes_per_hour=m.log.max_gb_per_hour * 1e9,
+        rates_hz=mission_mod.LOG_RATES_HZ,
+        heartbeat_rate=m.link.heartbeat_rate,
+        record_rate=m.log.record_rate,
+        compress=m.log.compress,
+        signed=signed,
+    )
+
+
+def _mb(x: float) -> str:
+    return f"{x / 1e9:.1f} GB" if x >= 1e10 else f"{x / 1e6:.0f} MB"
+
+
+def describe_log(
+    m: mission_mod.Mission, est: flightlog.LogEstimate, log_dir: Path, free: int
+) -> list[str]:
+    """Before take-off: the log's size per hour and where it goes, then a warning when the
+    free space would not hold the mission's longest duration (every stage's timeout), or
+    an hour of it."""
+    kept = (
+        "every frame"
+        if est.telemetry_rate is None
+        else f"telemetry at {est.telemetry_rate:g} Hz a vehicle"
+        + ("" if m.log.telemetry_rate is not None else " to fit [log] max_gb_per_hour")
+    )
+    record = "every tick" if m.log.record_rate is None else f"{m.log.record_rate:g} Hz"
+    how = "compressed" if m.log.compress else "uncompressed"
+    lines = [
+        f"log: about {_mb(est.bytes_per_hour)} per hour in {log_dir} ({free / 1e9:.1f} GB "
+        f"free; {how}, tlog {kept}, record {record})"
+    ]
+    lasts = free / est.bytes_s if est.bytes_s > 0 else math.inf
+    planned = mission_mod.planned_duration_s(m)
+    if lasts < planned:
+        lines.append(
+            f"warning: the free space holds about {_minutes(lasts)} of this log and the mission "
+            f"may take {_minutes(planned)}: free some, or thin it ([log] telemetry_rate, "
+            "record_rate)"
+        )
+    elif lasts < 3600.0:
+        lines.append(f"warning: the free space holds about {_minutes(lasts)} of this log")
+    if est.bytes_per_hour > m.log.max_gb_per_hour * 1e9 and m.log.telemetry_rate is None:
+        lines.append(
+            f"warning: even thinned the log takes more than [log] max_gb_per_hour = "
+            f"{m.log.max_gb_per_hour:g}: set [log] record_rate"
+        )
+    return lines
+
+
+def describe_log_written(log: FlightLog, flown_s: float, est: flightlog.LogEstimate) -> str:
+    """After the flight: what the log took, per hour of the flight flown."""
+    size = log.bytes_written()
+    per_hour = size / flown_s * 3600.0 if flown_s > 0 else math.nan
+    return (
+        f"log: {_mb(size)} in {flown_s:.0f} s of flight, about {_mb(per_hour)} per hour "
+        f"(estimated {_mb(est.bytes_per_hour)})"
+    )
+
+
+def _minutes(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "forever"
+    return f"{seconds / 60:.0f} min" if seconds < 5400 else f"{seconds / 3600:.1f} h"
 
 
 EXIT_LOSSES = 3

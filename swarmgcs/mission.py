@@ -8,6 +8,8 @@ commented example):
     [control]   the formation law's period, gains, limits, assignment cost, topology
     [[stage]]   in order: takeoff, formation (any number), land or rtl
     [safety]    abort separation, geofence, what to do when a vehicle is lost or a stage times out
+    [log]       what the flight log keeps (compression, telemetry and record rates) and the
+                disk it may take
 
 Unknown keys and wrong types are refused with the file, the line and the key.
 :func:`check_feasible` refuses, before anything arms, a mission that cannot work.
@@ -452,6 +454,43 @@ class LandStage:
     name: str = "land"
 
 
+@dataclass(frozen=True)
+class LogSettings:
+    """[log]: what the flight log keeps and how much disk it may take (swarmgcs/flightlog.py).
+
+    Every command, ACK, STATUSTEXT, vehicle HEARTBEAT (mode and arming), parameter, mission
+    item and landed state is always in the tlog, and the record keeps every tick unless
+    ``record_rate`` says otherwise; what is thinned is the rest of the telemetry."""
+
+    compress: bool = True
+    """gzip the tlog and the record as they are written (flight.tlog.gz, record.i32.gz, the
+    record in mm); false: the plain flight.tlog and record.f32 (about 4x the disk)."""
+    telemetry_rate: float | None = field(default=None, metadata={"min": 0.0})
+    """Hz: keep the telemetry in the tlog (positions, attitude, status, the setpoints sent,
+    our HEARTBEATs) at most this often per vehicle and message type; 0: every frame.
+    Unset: every frame while the log's estimate fits ``max_gb_per_hour``, else the highest of
+    10, 5, 2, 1, 0.5 Hz that fits."""
+    record_rate: float | None = field(default=None, metadata={"positive": True})
+    """Hz: rows of the flight record at most this often; unset: every tick (what
+    ``swarmgcs tune`` needs)."""
+    max_gb_per_hour: float = field(default=2.0, metadata={"positive": True})
+    """GB (10^9 bytes) per hour of flight the log may take when ``telemetry_rate`` is unset."""
+    warn_free_gb: float = field(default=1.0, metadata={"min": 0.0})
+    """GB: during the flight, say so (once) when the free space for the log falls under
+    this, or would last less than 10 minutes at the log's rate."""
+
+
+LOG_RATES_HZ = (10.0, 5.0, 2.0, 1.0, 0.5)
+"""Telemetry rates tried, highest first, when [log] telemetry_rate is unset and every frame
+would not fit [log] max_gb_per_hour."""
+
+
+def planned_duration_s(mission: Mission) -> float:
+    """s of mission time the mission may take at most: every stage's timeout (a formation
+    stage ends at its timeout even if it never holds)."""
+    return float(sum(s.timeout for s in mission.stages))
+
+
 STAGE_KINDS: dict[str, type] = {
     "takeoff": TakeoffStage,
     "formation": FormationStage,
@@ -471,6 +510,7 @@ class Mission:
     link: LinkSettings
     stages: tuple[Stage, ...]
     safety: Safety
+    log: LogSettings = field(default_factory=LogSettings)
 
     @property
     def law(self) -> LawParams:
@@ -486,7 +526,7 @@ def load(path: str | Path) -> Mission:
     path = Path(path)
     doc = Document(path, error=MissionError)
     data: dict[str, Any] = doc.data
-    known = {"name", "swarm", "sitl", "control", "link", "stage", "safety"}
+    known = {"name", "swarm", "sitl", "control", "link", "stage", "safety", "log"}
     for key in data:
         if key not in known:
             raise doc.error(key, f"unknown key (known: {', '.join(sorted(known))})")
@@ -500,6 +540,7 @@ def load(path: str | Path) -> Mission:
         ("control", Control),
         ("link", LinkSettings),
         ("safety", Safety),
+        ("log", LogSettings),
     )
     for key, cls in sections_of:
         table = data.get(key, {})

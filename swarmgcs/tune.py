@@ -41,7 +41,7 @@ from scipy import optimize, signal
 
 from swarmgcs import stability
 from swarmgcs.control import LawParams
-from swarmgcs.flightlog import Record, read_record
+from swarmgcs.flightlog import Record, read_record, record_path
 
 PROG = "swarmgcs tune"
 AXES = ("x", "y", "z")
@@ -486,14 +486,14 @@ def load_log(directory: Path) -> Record:
     directory = Path(directory)
     if not directory.is_dir():
         raise TuneError(f"{directory}: no such log directory")
-    for name in ("record.json", "record.f32"):
-        if not (directory / name).is_file():
-            raise TuneError(f"{directory / name}: missing (not a flight log)")
+    where = record_path(directory)  # record.i32.gz, or an older log's record.f32
+    for path in (directory / "record.json", where):
+        if not path.is_file():
+            raise TuneError(f"{path}: missing (not a flight log)")
     try:
         rec = read_record(directory)
     except (ValueError, KeyError, TypeError, OSError) as exc:
-        raise TuneError(f"{directory / 'record.f32'}: unreadable flight record ({exc})") from None
-    where = directory / "record.f32"
+        raise TuneError(f"{where}: unreadable flight record ({exc})") from None
     kinds = rec.header.get("stage_kinds") or []
     if "formation" not in kinds:
         raise TuneError(f"{where}: the log has no formation stage to identify from")
@@ -642,7 +642,7 @@ def run(args: argparse.Namespace) -> int:
         try:
             result = tune(rec, m.law, tolerances, args.margin)
         except TuneError as exc:
-            raise TuneError(f"{args.log_dir / 'record.f32'}: {exc}") from None
+            raise TuneError(f"{record_path(args.log_dir)}: {exc}") from None
         result["log"] = str(args.log_dir)
         result["mission_file"] = str(m.path)
         out = args.log_dir / "tune.json"

@@ -10,9 +10,8 @@ from pathlib import Path
 
 import pytest
 from papers_mission import assert_papers_mission_passed
-from pymavlink import mavutil
 
-from swarmgcs.flightlog import read_events, read_record
+from swarmgcs.flightlog import open_tlog, read_events, read_record
 
 ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "missions" / "square_triangle.toml"
@@ -72,7 +71,7 @@ def test_the_flight_log_is_complete(paper_flight):
     for kind in ("stage", "assign", "armed", "takeoff", "landed"):
         assert kind in events
     # the tlog is every datagram, readable by pymavlink
-    tlog = mavutil.mavlink_connection(str(flight / "flight.tlog"))
+    tlog = open_tlog(flight)  # flight.tlog.gz through pymavlink
     kinds: dict[str, int] = {}
     while (msg := tlog.recv_match()) is not None:
         kinds[msg.get_type()] = kinds.get(msg.get_type(), 0) + 1

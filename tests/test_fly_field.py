@@ -22,7 +22,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 
-from swarmgcs.flightlog import read_events
+from swarmgcs.flightlog import open_tlog, read_events, tlog_bytes
 from swarmgcs.link.ports import free_tcp_block, free_udp_block
 
 pytestmark = pytest.mark.slow
@@ -263,7 +263,7 @@ class SplittingProxy:
 
 def tlog_records(path: Path) -> list[tuple[int, bytes]]:
     """Split a tlog by the MAVLink frame lengths: (stamp us, frame) per record."""
-    data = path.read_bytes()
+    data = tlog_bytes(path)  # flight.tlog.gz or flight.tlog
     out, at = [], 0
     while at < len(data):
         stamp = struct.unpack(">Q", data[at : at + 8])[0]
@@ -293,14 +293,14 @@ def test_a_flight_over_tcp_split_at_random_bytes_logs_whole_frames(tmp_path):
     assert out.returncode == 0, (out.stdout + out.stderr)[-3000:]
     assert proxy.pieces > 2_000  # the frames really were cut up
     flight = only_flight(tmp_path / "flights")
-    records = tlog_records(flight / "flight.tlog")
+    records = tlog_records(flight)
     decoder = mav.MAVLink(None)
     for _stamp, frame in records:  # every record is one whole frame with a good CRC
         assert decoder.decode(bytearray(frame)) is not None
     stamps = [s for s, _ in records]
     assert stamps == sorted(stamps)
     # pymavlink's own tlog reader goes from the first frame to the last without losing sync
-    log = mavutil.mavlink_connection(str(flight / "flight.tlog"))
+    log = open_tlog(flight)
     kinds: dict[str, int] = {}
     last = None
     while (m := log.recv_match()) is not None:
@@ -311,7 +311,7 @@ def test_a_flight_over_tcp_split_at_random_bytes_logs_whole_frames(tmp_path):
     assert kinds["GLOBAL_POSITION_INT"] > 100 and kinds["SET_POSITION_TARGET_GLOBAL_INT"] > 100
     assert last is not None and stamps[-1] / 1e6 - stamps[0] / 1e6 > 10.0
     # the landing is in it: the last heartbeats from the vehicles say disarmed
-    log = mavutil.mavlink_connection(str(flight / "flight.tlog"))
+    log = open_tlog(flight)
     armed_at_end = {}
     while (m := log.recv_match(type="HEARTBEAT")) is not None:
         if m.get_srcSystem() in (1, 2):

@@ -21,7 +21,7 @@ from test_fly import SPEEDUP, _fly, _only_flight
 from test_fly_field import Sitl, small_mission
 from test_fly_gcs_killed import heights
 
-from swarmgcs.flightlog import read_events
+from swarmgcs.flightlog import open_tlog, read_events
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.truth import true_min_separation
 
@@ -79,7 +79,7 @@ def test_the_simulator_flew_ten_of_each_and_holds_each_familys_failsafe(mixed_fl
             "NAV_DLL_ACT": 3.0,
         }, (v, kept[v])
     # the wire says who is who: PX4's HEARTBEAT and custom modes from 11-20 only
-    tlog = mavutil.mavlink_connection(str(flight / "flight.tlog"))
+    tlog = open_tlog(flight)
     autopilot: dict[int, set[int]] = {}
     offboard: set[int] = set()
     while (msg := tlog.recv_match(type="HEARTBEAT")) is not None:

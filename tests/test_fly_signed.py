@@ -20,6 +20,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 from test_fly_field import HOME, Sitl, only_flight
 
+from swarmgcs.flightlog import open_tlog, tlog_bytes
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.signatures import timestamp_of, write_key
 from swarmgcs.truth import true_min_separation
@@ -43,7 +44,7 @@ def key_file(tmp_path: Path) -> tuple[Path, bytes]:
 
 
 def frames_of(tlog: Path) -> list:
-    conn = mavutil.mavlink_connection(str(tlog))
+    conn = open_tlog(tlog)
     out = []
     while (m := conn.recv_msg()) is not None:
         out.append(m)
@@ -64,7 +65,7 @@ def test_the_papers_mission_flies_signed_and_its_tlog_is_signed_frame_by_frame(t
     summary = json.loads((flight / "summary.json").read_text())
     assert_papers_mission_passed(summary)
     assert summary["signing"] == {"signed": True, "rejected_frames": 0, "rejected_by_id": {}}
-    frames = frames_of(flight / "flight.tlog")
+    frames = frames_of(flight)
     assert len(frames) > 20_000  # both ways: setpoints up, telemetry down
     bad = [m for m in frames if m.get_type() == "BAD_DATA"]
     assert not bad
@@ -79,7 +80,7 @@ def test_the_papers_mission_flies_signed_and_its_tlog_is_signed_frame_by_frame(t
         check.signing.timestamp = 0
         assert check.decode(bytearray(m.get_msgbuf())).get_signed()
     assert key.hex() not in out.stdout + out.stderr
-    assert key not in (flight / "flight.tlog").read_bytes()  # SETUP_SIGNING never went out
+    assert key not in tlog_bytes(flight)  # SETUP_SIGNING never went out
 
 
 class Spoofer(threading.Thread):

@@ -178,7 +178,7 @@ def test_a_log_with_no_formation_stage(tmp_path, capsys):
     _log(tmp_path, ["takeoff", "land"], 50)
     code, _, err = _tune(capsys, tmp_path, "--mission", MISSION)
     assert code == 2 and err.count("\n") == 1
-    assert "record.f32" in err and "no formation stage" in err
+    assert "record.i32.gz" in err and "no formation stage" in err
 
 
 def test_a_log_too_short(tmp_path, capsys):
