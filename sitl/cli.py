@@ -1,4 +1,5 @@
-"""``python -m sitl`` (and ``swarmgcs sitl``): N simulated ArduPilot copters on UDP or TCP.
+"""``python -m sitl`` (and ``swarmgcs sitl``): N simulated ArduPilot copters on UDP, TCP or
+one serial line (a pseudo-terminal the simulator creates, or a terminal device it is given).
 
 Parses the options, places the vehicles, loads their saved parameters and signing
 keys (``--state-dir``) and the ``--signing-key``, builds the world, the fleet and the
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from sitl import faults as faults_mod
-from sitl import impair
+from sitl import impair, radio
 from sitl.environment import GpsNoise
 from sitl.geodesy import LocalTangentPlane
 from sitl.gpserror import DEFAULT_TIME_CONSTANT_S, Glitch, PositionError, Wander
@@ -192,6 +193,15 @@ off). A vehicle's own timestamp is its simulated clock (the wall clock at start 
 simulated time, so ahead of the wall clock with --speedup above 1), raised by every
 newer accepted timestamp; a new stream may be at most 60 s behind it."""
 
+SERIAL_HELP = f"""\
+As a telemetry radio (a SiK on /dev/ttyUSB0 at 57600 baud) in the field: every vehicle on
+one serial line, told apart by system id, raw 8N1. The simulator sends no faster than
+--baud allows (B/10 bytes/s each way, default {radio.DEFAULT_BAUD}; 0: no limit; in
+simulated time, as every field condition) and queues at most --queue-bytes each way; a frame
+that does not fit is dropped and counted at exit. The ground station opens the printed
+device: swarmgcs fly MISSION --connect /dev/pts/N,57600. Per-vehicle --loss, --latency-ms,
+... apply on top, to each frame once it is through the line."""
+
 FAULTS_HELP = """\
 --faults FILE: a TOML list of [[fault]] tables, each started at the first tick at or after
 "at" (simulated s) and ended "duration" s later (absent: for good), a line printed at each:
@@ -258,10 +268,11 @@ def _add_field_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--baud",
         type=_non_negative,
-        default=0.0,
+        default=None,
         metavar="B",
         help="a serial radio of B bit/s, so B/10 bytes/s (8N1; 57600 -> 5760 B/s), sending "
-        "one datagram after another; 0: no limit (default 0)",
+        "one datagram after another; 0: no limit (default 0). With --serial-pty or "
+        f"--serial-device: the shared line's rate, each way (default {radio.DEFAULT_BAUD})",
     )
     g.add_argument(
         "--queue-bytes",
@@ -269,7 +280,8 @@ def _add_field_arguments(p: argparse.ArgumentParser) -> None:
         default=impair.DEFAULT_QUEUE_BYTES,
         metavar="N",
         help="bytes that may wait for the --baud radio (the one on the air included); a "
-        "datagram that does not fit is dropped (default %(default)s)",
+        "datagram (on a serial line: a frame) that does not fit is dropped (default "
+        "%(default)s)",
     )
     g.add_argument(
         "--link-spec",
@@ -417,6 +429,20 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="URL",
         help="udpout:HOST:PORT or udpin:HOST:PORT: all vehicles on one link",
     )
+    g = p.add_argument_group("serial link (a telemetry radio)", SERIAL_HELP)
+    g.add_argument(
+        "--serial-pty",
+        action="store_true",
+        help="all vehicles on one serial line, a pseudo-terminal pair created here; the "
+        "device to open (/dev/pts/N) is printed in the ready line",
+    )
+    g.add_argument(
+        "--serial-device",
+        default=None,
+        metavar="PATH",
+        help="all vehicles on this terminal device instead (one end of a socat pty pair, "
+        "or a serial port wired to the ground station's), opened raw and locked",
+    )
     p.add_argument(
         "--state-dir",
         default=None,
@@ -537,7 +563,22 @@ def build(args: argparse.Namespace) -> Sim:
         raise UsageError("--seed must be zero or more")
     if args.tcp and args.gcs is not None:
         raise UsageError("--tcp and --gcs cannot be used together (--gcs is one UDP link)")
-    if args.gcs is None:
+    serial = serial_link(args)
+    if serial:
+        if args.serial_pty and args.serial_device is not None:
+            raise UsageError(
+                "--serial-pty creates a pseudo-terminal, --serial-device takes one: "
+                "give one of them"
+            )
+        other = "--gcs" if args.gcs is not None else "--tcp" if args.tcp else None
+        if other is not None:
+            raise UsageError(f"{other} and a serial link cannot be used together")
+        if args.count > MAX_SHARED_VEHICLES:
+            raise UsageError(
+                f"a serial link shares one line by system id: at most {MAX_SHARED_VEHICLES} "
+                "vehicles"
+            )
+    elif args.gcs is None:
         last = args.base_port + args.count - 1
         if args.base_port < 1 or last > MAX_PORT:
             kind = "TCP" if args.tcp else "UDP"
@@ -566,9 +607,10 @@ def build(args: argparse.Namespace) -> Sim:
     store, saved = _load_state(args.state_dir, args.count)
     keystore, keys, signing_source = _load_keys(args)
     sysids = boot_sysids(system_ids(args.count), saved, autopilots)
-    if args.gcs is not None and len(set(sysids)) != len(sysids):
+    if (args.gcs is not None or serial) and len(set(sysids)) != len(sysids):
+        shared = "--gcs" if args.gcs is not None else "a serial link"
         raise UsageError(
-            f"--gcs tells vehicles apart by system id, but {SYSID_PARAM} saved in "
+            f"{shared} tells vehicles apart by system id, but {SYSID_PARAM} saved in "
             f"{args.state_dir} gives two vehicles the same"
         )
     positions = np.column_stack([xy, np.zeros(args.count)])
@@ -622,8 +664,20 @@ def _announce(line: str) -> None:
     print(f"{PROG}: {line}", flush=True)
 
 
+def serial_link(args: argparse.Namespace) -> bool:
+    """Every vehicle on one serial line (--serial-pty or --serial-device)."""
+    return bool(getattr(args, "serial_pty", False) or getattr(args, "serial_device", None))
+
+
+def serial_baud(args: argparse.Namespace) -> float:
+    """bit/s of the shared serial line: --baud, else the radio's usual 57600."""
+    return radio.DEFAULT_BAUD if args.baud is None else args.baud
+
+
 def link_base(args: argparse.Namespace) -> impair.ChannelSpec:
-    """The link settings of the flat options (--loss ... --queue-bytes)."""
+    """The link settings of the flat options (--loss ... --queue-bytes) for each vehicle's
+    channel; on a serial line --baud is the line's, not each vehicle's."""
+    baud = 0.0 if args.baud is None or serial_link(args) else args.baud
     try:
         return impair.ChannelSpec(
             loss=args.loss,
@@ -632,7 +686,7 @@ def link_base(args: argparse.Namespace) -> impair.ChannelSpec:
             jitter_ms=args.jitter_ms,
             jitter_dist=args.jitter_dist,
             duplicate=args.duplicate,
-            baud=args.baud,
+            baud=baud,
             queue_bytes=args.queue_bytes,
         )
     except ValueError as exc:
@@ -645,11 +699,20 @@ def field_conditions(
     """The link impairments and the reported position's error the options ask for
     (None, None by default: the links and the telemetry are then exactly as without).
     Raises UsageError naming the option at fault."""
+    serial = serial_link(args)
+    if serial:
+        for rule in args.link_spec:
+            if "baud" in rule.values or "queue_bytes" in rule.values:
+                raise UsageError(
+                    f"--link-spec '{rule.text}': on a serial line every vehicle shares its rate "
+                    "and queue: set them with --baud and --queue-bytes"
+                )
     try:
         down, up = impair.channel_specs(count, link_base(args), args.link_spec)
     except ValueError as exc:
         raise UsageError(f"--link-spec {exc}") from None
-    impairment = impair.Impairment.build(down, up, seed=args.seed, fifo=args.tcp)
+    # a stream (TCP, a serial line) keeps its order: jitter delays but never reorders
+    impairment = impair.Impairment.build(down, up, seed=args.seed, fifo=args.tcp or serial)
     wander = Wander(args.gps_wander, args.gps_wander_tau, args.gps_white)
     try:
         error = PositionError(count, wander=wander, glitches=args.gps_glitch, seed=args.seed)
@@ -662,6 +725,15 @@ def _link(fleet: Fleet, args: argparse.Namespace) -> Link:
     """The transport the options ask for (its sockets are bound here)."""
     if args.gcs is not None:
         return SharedPort(fleet, args.gcs)
+    if serial_link(args):
+        baud, queue = serial_baud(args), args.queue_bytes
+        if args.serial_pty:
+            master, slave, path = radio.open_pty(baud)
+            return radio.SerialLink(
+                fleet, master, path, baud=baud, queue_bytes=queue, hold=slave, created=True
+            )
+        fd = radio.open_device(args.serial_device, baud)
+        return radio.SerialLink(fleet, fd, args.serial_device, baud=baud, queue_bytes=queue)
     if args.tcp:
         return TcpVehiclePorts(fleet, args.host, args.base_port)
     return VehiclePorts(fleet, args.host, args.base_port)
@@ -771,6 +843,15 @@ def _print_vehicles(sim: Sim, args: argparse.Namespace) -> None:
         last = args.base_port + sim.fleet.n - 1
         where = f"tcp {args.host}:{args.base_port}-{last}, one client per vehicle"
         print(f"{PROG}: ready on {where}, Ctrl-C to stop", flush=True)
+    elif link.kind == "serial":
+        what = "pseudo-terminal" if link.created else "device"
+        rate = f"{link.baud:g} baud" if link.baud > 0 else "no rate limit"
+        print(
+            f"{PROG}: serial {what} {link.device}: {sim.fleet.n} vehicles by system id, "
+            f"{rate} ({link.baud / impair.BITS_PER_BYTE:g} B/s each way), queue "
+            f"{args.queue_bytes} B each way"
+        )
+        print(f"{PROG}: ready on serial {link.url}, Ctrl-C to stop", flush=True)
     else:
         print(f"{PROG}: ready, Ctrl-C to stop", flush=True)
 
@@ -827,6 +908,8 @@ def _ranges(numbers: list[int]) -> str:
 def field_summary(sim: Sim) -> list[str]:
     """The exit lines of the field conditions (the impairments' counters, the truth log)."""
     out = []
+    if sim.server.link.kind == "serial":
+        out.append(sim.server.link.summary())
     if sim.server.link.impair is not None:
         out += sim.server.link.impair.summary_lines()
     if sim.faults is not None:
@@ -843,8 +926,11 @@ def _summary(sim: Sim) -> str:
     link = sim.server.link
     ls = link.stats
     tcp = link.kind == "tcp"
-    rx_unit, tx_unit = ("reads", "writes") if tcp else ("datagrams", "datagrams")
+    stream = tcp or link.kind == "serial"
+    rx_unit, tx_unit = ("reads", "writes") if stream else ("datagrams", "datagrams")
     clients = f"; {ls.connections} tcp clients, {ls.dropped_frames} frames dropped" if tcp else ""
+    if link.kind == "serial":
+        clients = f"; {link.dropped()}"
     refused = [t[name] for name in REJECT_COUNTERS]
     signing = ""
     if any(refused) or sim.fleet.signing.active or sim.signing_source is not None:

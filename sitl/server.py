@@ -600,7 +600,77 @@ class TcpVehiclePorts(Link):
         self.listeners = []
 
 
-class SharedPort(Link):
+class SystemIdLink(Link):
+    """A link that carries every vehicle at once, told apart by system id (:class:`SharedPort`
+    over UDP, :class:`sitl.radio.SerialLink` over a serial line): an inbound message goes
+    to the vehicle its ``target_system`` names (0 or none: every vehicle; an unknown id is
+    counted ``misaddressed``). Impaired (:attr:`Link.impair`), every vehicle still has its
+    own channel, as behind its own radio: the messages for a vehicle are offered to its
+    inbound channel together."""
+
+    row_of_sysid: dict[int, int]
+
+    def _index_sysids(self) -> None:
+        """The row of every system id (ValueError if two vehicles share one)."""
+        self.row_of_sysid = {s: i for i, s in enumerate(self.fleet.sysids)}
+        if len(self.row_of_sysid) != self.fleet.n:
+            raise ValueError("vehicles sharing one link need distinct system ids")
+
+    def _route(self, m) -> None:
+        fleet = self.fleet
+        target = getattr(m, "target_system", None)
+        if target:
+            i = self.row_of_sysid.get(target)
+            if i is None:
+                self.stats.misaddressed += 1
+            else:
+                _handle(fleet, i, m)
+        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and not fleet.signing.active:
+            # every vehicle at once; with signing, each vehicle checks it (the loop below)
+            fleet.heartbeat_from(m.get_srcSystem())
+            rx = fleet.counters["rx_messages"]
+            rx += 1
+            if fleet.deaf:  # a vehicle whose link is down never got it
+                rx[list(fleet.deaf)] -= 1
+        else:
+            for i in range(fleet.n):
+                _handle(fleet, i, m)
+
+    def _route_impaired(self, msgs: list, nbytes: int, moved: tuple[str, int] | None) -> None:
+        """Messages (of ``nbytes`` on the wire; from ``moved``, the reply address if a frame
+        passes the signing check, or None), grouped by the vehicle they are for, each group
+        offered to that vehicle's inbound channel."""
+        fleet = self.fleet
+        groups: dict[int, list] = {}
+        for m in msgs:
+            target = getattr(m, "target_system", None)
+            if target:
+                i = self.row_of_sysid.get(target)
+                if i is None:
+                    self.stats.misaddressed += 1
+                else:
+                    groups.setdefault(i, []).append(m)
+            else:
+                for i in range(fleet.n):
+                    groups.setdefault(i, []).append(m)
+        for i, group in groups.items():
+            payload = (moved, tuple(group))
+            for _ in range(self._submit_up(i, payload, nbytes)):
+                self._deliver(i, payload)
+
+    def _deliver(self, row: int, payload: tuple) -> None:
+        moved, msgs = payload
+        verified = self.fleet.signing.verified
+        for m in msgs:
+            _handle(self.fleet, row, m)
+        if moved is not None and self.fleet.signing.verified != verified:
+            self._moved_to(moved)
+
+    def _moved_to(self, addr: tuple[str, int]) -> None:
+        """A frame from ``addr`` passed a vehicle's key: answers go there now (UDP)."""
+
+
+class SharedPort(SystemIdLink):
     """Every vehicle behind one UDP socket, routed by system id.
 
     ``udpout:HOST:PORT``: send everything to that address (the GCS listens there).
@@ -626,9 +696,7 @@ class SharedPort(Link):
             self.peer = (host, port)
         self.kind = kind
         self.parser = _parser()
-        self.row_of_sysid = {s: i for i, s in enumerate(fleet.sysids)}
-        if len(self.row_of_sysid) != fleet.n:
-            raise ValueError("vehicles sharing one link need distinct system ids")
+        self._index_sysids()
         self._all = np.arange(fleet.n)
 
     def filenos(self) -> list[int]:
@@ -666,55 +734,8 @@ class SharedPort(Link):
             if moved is not None and fleet.signing.verified != verified:
                 self.peer = moved
 
-    def _route(self, m) -> None:
-        fleet = self.fleet
-        target = getattr(m, "target_system", None)
-        if target:
-            i = self.row_of_sysid.get(target)
-            if i is None:
-                self.stats.misaddressed += 1
-            else:
-                _handle(fleet, i, m)
-        elif m.get_msgId() == mavlink.MAVLINK_MSG_ID_HEARTBEAT and not fleet.signing.active:
-            # every vehicle at once; with signing, each vehicle checks it (the loop below)
-            fleet.heartbeat_from(m.get_srcSystem())
-            rx = fleet.counters["rx_messages"]
-            rx += 1
-            if fleet.deaf:  # a vehicle whose link is down never got it
-                rx[list(fleet.deaf)] -= 1
-        else:
-            for i in range(fleet.n):
-                _handle(fleet, i, m)
-
-    def _route_impaired(self, msgs: list, nbytes: int, moved: tuple[str, int] | None) -> None:
-        """One datagram's messages, grouped by the vehicle they are for, each group offered
-        to that vehicle's inbound channel (a datagram of ``nbytes``; from ``moved``, the
-        reply address if a frame passes the signing check, or None)."""
-        fleet = self.fleet
-        groups: dict[int, list] = {}
-        for m in msgs:
-            target = getattr(m, "target_system", None)
-            if target:
-                i = self.row_of_sysid.get(target)
-                if i is None:
-                    self.stats.misaddressed += 1
-                else:
-                    groups.setdefault(i, []).append(m)
-            else:
-                for i in range(fleet.n):
-                    groups.setdefault(i, []).append(m)
-        for i, group in groups.items():
-            payload = (moved, tuple(group))
-            for _ in range(self._submit_up(i, payload, nbytes)):
-                self._deliver(i, payload)
-
-    def _deliver(self, row: int, payload: tuple) -> None:
-        moved, msgs = payload
-        verified = self.fleet.signing.verified
-        for m in msgs:
-            _handle(self.fleet, row, m)
-        if moved is not None and self.fleet.signing.verified != verified:
-            self.peer = moved
+    def _moved_to(self, addr: tuple[str, int]) -> None:
+        self.peer = addr
 
     def flush(self) -> None:
         fleet = self.fleet
