@@ -11,6 +11,7 @@ knows what a message means.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import math
 import os
@@ -431,14 +432,35 @@ class _TcpClient(asyncio.Protocol):
         self.transport = None
 
 
+SERIAL_PENDING_BYTES = 4096
+"""bytes a serial connection holds for the device when the device takes them slower than
+they are written (a radio's line at its baud rate); past it the oldest whole frames not
+yet started are dropped, so the line always carries whole frames and the freshest."""
+
+
 class SerialConnection(_StreamConnection):
-    """A serial device through pyserial, read with the loop's reader callback (POSIX)."""
+    """A serial device (a telemetry radio, or a pseudo-terminal) through pyserial, read and
+    written non-blocking with the loop's reader and writer callbacks (POSIX).
+
+    What the device does not take at once waits, whole frames in order; past
+    :data:`SERIAL_PENDING_BYTES` the oldest waiting frames that have not started are
+    dropped (counted in ``send_errors`` and ``dropped_frames``): a setpoint late by a
+    second is worth less than the newest. The device gone (EIO, end of file) closes the
+    connection (``last_error`` says why)."""
 
     def __init__(self, url: ConnectionURL, codec: Codec, sink: Sink) -> None:
         super().__init__(url, codec, sink)
         self._serial: Any = None
         self._fd: int | None = None
-        self._pending = bytearray()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._chunks: collections.deque[bytes] = collections.deque()
+        """Writes (whole frames) not yet taken by the device, oldest first."""
+        self._head_sent = 0
+        """Bytes of the first chunk already taken (it has started: never dropped)."""
+        self._pending_bytes = 0
+        self._writing = False
+        self.dropped_frames = 0
+        """Writes dropped because the device fell SERIAL_PENDING_BYTES behind."""
 
     async def open(self) -> None:
         try:
@@ -449,70 +471,99 @@ class SerialConnection(_StreamConnection):
             self._serial = serial.Serial(
                 self.url.device, self.url.baud, timeout=0, write_timeout=0, exclusive=True
             )
-        except (OSError, serial.SerialException) as exc:
+        except (OSError, ValueError, serial.SerialException) as exc:
             raise LinkError(f"{self.url}: cannot open serial device: {exc}") from exc
         self._fd = self._serial.fileno()
         os.set_blocking(self._fd, False)
-        asyncio.get_running_loop().add_reader(self._fd, self._readable)
+        self._loop = asyncio.get_running_loop()
+        self._loop.add_reader(self._fd, self._readable)
         self.connected.set()
 
     def _readable(self) -> None:
-        try:
-            data = os.read(self._fd, 4096)  # type: ignore[arg-type]
-        except BlockingIOError:
+        if self._fd is None:
             return
-        except OSError as exc:
+        try:
+            data = os.read(self._fd, 65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError as exc:  # EIO: the far end of a pty closed, a USB radio unplugged
             self.last_error = exc
             self.close()
             return
-        if data:
-            self._feed(data)
+        if not data:  # end of file: the device is gone (else the reader would spin)
+            self.last_error = EOFError(f"{self.url}: end of file")
+            self.close()
+            return
+        self._feed(data)
 
     def write(self, data: bytes, addr: Any = None) -> None:
+        if self._fd is None:
+            self.send_errors += 1
+            return
         if self.taps:
             for tap in self.taps:
                 tap(data)
-        self._write(data)
+        self._chunks.append(bytes(data))
+        self._pending_bytes += len(data)
+        self._drain()
+        self._trim()
 
-    def _write(self, data: bytes) -> None:
-        if self._fd is None:
+    def _trim(self) -> None:
+        """Drop the oldest chunks that have not started until the rest fit."""
+        chunks = self._chunks
+        while self._pending_bytes > SERIAL_PENDING_BYTES and len(chunks) > 1:
+            i = 1 if self._head_sent else 0
+            dropped = chunks[i]
+            del chunks[i]
+            self._pending_bytes -= len(dropped)
+            self.dropped_frames += 1
             self.send_errors += 1
-            return
-        buf = self._pending + data if self._pending else data
-        try:
-            n = os.write(self._fd, buf)
-        except BlockingIOError:
-            n = 0
-        except OSError as exc:
-            self.send_errors += 1
-            self.last_error = exc
-            return
-        self.bytes_out += n
-        rest = buf[n:]
-        if len(rest) > 4096:  # the radio cannot keep up: drop the oldest, count it
-            self.send_errors += 1
-            rest = rest[-4096:]
-        self._pending = bytearray(rest)
-        if self._pending:
-            loop = asyncio.get_running_loop()
-            loop.add_writer(self._fd, self._flush)
 
-    def _flush(self) -> None:
-        loop = asyncio.get_running_loop()
-        if self._fd is None:
+    def _drain(self) -> None:
+        """Hand the device what it takes now; wait for it to be writable for the rest."""
+        fd, chunks = self._fd, self._chunks
+        if fd is None:
             return
-        loop.remove_writer(self._fd)
-        if self._pending:
-            data, self._pending = bytes(self._pending), bytearray()
-            self._write(data)
+        while chunks:
+            head = chunks[0]
+            try:
+                n = os.write(fd, memoryview(head)[self._head_sent :])
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError as exc:
+                self.send_errors += 1
+                self.last_error = exc
+                self.close()
+                return
+            self.bytes_out += n
+            self._pending_bytes -= n
+            self._head_sent += n
+            if self._head_sent < len(head):
+                break
+            chunks.popleft()
+            self._head_sent = 0
+        want = bool(chunks)
+        if want != self._writing and self._loop is not None:
+            if want:
+                self._loop.add_writer(fd, self._drain)
+            else:
+                self._loop.remove_writer(fd)
+            self._writing = want
+
+    @property
+    def backlog(self) -> int:
+        return self._pending_bytes
 
     def close(self) -> None:
         super().close()
-        if self._fd is not None:
-            loop = asyncio.get_running_loop()
-            loop.remove_reader(self._fd)
-            loop.remove_writer(self._fd)
-            self._fd = None
+        fd, loop = self._fd, self._loop
+        self._fd = None
+        if fd is not None and loop is not None and not loop.is_closed():
+            loop.remove_reader(fd)
+            loop.remove_writer(fd)
+        self._writing = False
+        self._chunks.clear()
+        self._pending_bytes = self._head_sent = 0
         if self._serial is not None:
             with contextlib.suppress(Exception):
                 self._serial.close()
