@@ -194,13 +194,13 @@ simulated time, so ahead of the wall clock with --speedup above 1), raised by ev
 newer accepted timestamp; a new stream may be at most 60 s behind it."""
 
 SERIAL_HELP = f"""\
-As a telemetry radio (a SiK on /dev/ttyUSB0 at 57600 baud) in the field: every vehicle on
+As a telemetry radio in the field (a SiK on /dev/ttyUSB0 at 57600 baud): every vehicle on
 one serial line, told apart by system id, raw 8N1. The simulator sends no faster than
---baud allows (B/10 bytes/s each way, default {radio.DEFAULT_BAUD}; 0: no limit; in
-simulated time, as every field condition) and queues at most --queue-bytes each way; a frame
-that does not fit is dropped and counted at exit. The ground station opens the printed
-device: swarmgcs fly MISSION --connect /dev/pts/N,57600. Per-vehicle --loss, --latency-ms,
-... apply on top, to each frame once it is through the line."""
+--baud allows, each way (B/10 bytes/s, default {radio.DEFAULT_BAUD}; 0: no limit; per wall
+second times --speedup), and queues at most --queue-bytes each way; a frame that does not
+fit is dropped whole and counted in the stop line. The ground station opens the
+printed device: swarmgcs fly MISSION --connect /dev/pts/N,57600. Per-vehicle --loss,
+--latency-ms, ... apply on top, to each frame once it is through the line."""
 
 FAULTS_HELP = """\
 --faults FILE: a TOML list of [[fault]] tables, each started at the first tick at or after
@@ -347,7 +347,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(
         prog=PROG,
         description="Simulated ArduPilot Copter (GUIDED, RTL, LAND, ...) or PX4 (--autopilot "
-        "px4: OFFBOARD, AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL, ...) vehicles on MAVLink/UDP.",
+        "px4: OFFBOARD, AUTO.TAKEOFF, AUTO.LAND, AUTO.RTL, ...) vehicles on MAVLink over UDP, "
+        "TCP or one serial line.",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--count", type=int, required=True, help="number of vehicles")
@@ -726,14 +727,17 @@ def _link(fleet: Fleet, args: argparse.Namespace) -> Link:
     if args.gcs is not None:
         return SharedPort(fleet, args.gcs)
     if serial_link(args):
-        baud, queue = serial_baud(args), args.queue_bytes
+        baud, queue, speedup = serial_baud(args), args.queue_bytes, args.speedup
+
+        def line_clock() -> float:  # the wall's, at the simulator's pace
+            return time.monotonic() * speedup
+
+        common = {"baud": baud, "queue_bytes": queue, "clock": line_clock}
         if args.serial_pty:
             master, slave, path = radio.open_pty(baud)
-            return radio.SerialLink(
-                fleet, master, path, baud=baud, queue_bytes=queue, hold=slave, created=True
-            )
+            return radio.SerialLink(fleet, master, path, hold=slave, created=True, **common)
         fd = radio.open_device(args.serial_device, baud)
-        return radio.SerialLink(fleet, fd, args.serial_device, baud=baud, queue_bytes=queue)
+        return radio.SerialLink(fleet, fd, args.serial_device, **common)
     if args.tcp:
         return TcpVehiclePorts(fleet, args.host, args.base_port)
     return VehiclePorts(fleet, args.host, args.base_port)

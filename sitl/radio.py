@@ -16,8 +16,12 @@ air included) that drops whole new frames when it is full, as a radio's buffer d
 frame reaches the far end (is written into the terminal, or handled by its vehicle) at
 the first tick at or after the moment its last byte is through, so the bytes the ground
 station reads in any window of ``t`` seconds are at most ``baud / 10 * t`` plus a tick's
-worth. Times are simulated time, as every field condition's: at ``--speedup X`` the line
-runs X times faster per wall second.
+worth. The line's clock is the wall clock times ``--speedup`` (:attr:`SerialLink.clock`),
+not the simulated time: a simulator that falls behind and then catches up (ticks back to
+back, up to a quarter of a second of simulated time) would otherwise send that burst
+faster than the line can; a real radio does not wait for its autopilot either. At x1 the
+line runs exactly at its baud rate per wall second; at ``--speedup X`` X times faster,
+as the vehicles' streams.
 
 Inbound bytes are a stream: one parser keeps a partial frame until the rest arrives
 (:func:`sitl.server.parse_stream`); each message is routed by ``target_system``
@@ -26,15 +30,15 @@ frames are offered to the radio vehicle by vehicle from a rotating start, so whe
 is saturated no vehicle is always last in line and never heard. With per-vehicle
 impairments (``--loss``, ``--latency-ms``, ...) each frame, once through the line, passes
 its vehicle's channel (a frame is the unit of loss on a serial link; the channel keeps
-order, as a serial line does); a frame of a vehicle in the ground station's direction
-likewise once it is through.
+order, as a serial line does), and a message from the ground station, once through,
+passes the channel of each vehicle it is for.
 
-What the ground station does not read waits in the terminal (the kernel holds tens of
-kilobytes) and then in :data:`MAX_PENDING` bytes here; past that whole frames are dropped
-and counted ``unread``. A pyserial client empties the terminal's input when it opens, so a
-ground station that comes late does not read old telemetry. The created pty's slave stays
-open in this process, so a ground station may close it and open it again; a taken device
-whose far end goes away (EIO) is given up, with one line on stderr.
+What the ground station does not read waits in the terminal (the kernel holds some
+kilobytes: 18 kB here) and then in :data:`MAX_PENDING` bytes here; past that whole frames
+are dropped and counted ``unread``. A pyserial client empties the terminal's input when it
+opens, so a ground station that comes late does not read old telemetry. The created pty's
+slave stays open in this process, so a ground station may close it and open it again; a
+taken device whose far end goes away (EIO) is given up, with one line on stderr.
 """
 
 from __future__ import annotations
@@ -45,8 +49,10 @@ import os
 import select
 import sys
 import termios
+import time
 import tty
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -74,7 +80,7 @@ class RadioQueue:
     """One direction of a serial line of ``baud`` bit/s: frames go out whole, one after the
     other, through a :class:`Serializer` whose queue holds at most ``queue_bytes``.
 
-    :meth:`offer` a frame at simulated time ``now`` (False: the queue was full, it is
+    :meth:`offer` a frame at time ``now`` (s, the line's clock; False: the queue was full, it is
     dropped and counted); :meth:`due` gives the frames whose last byte is through by
     ``now``, in the order offered. Pure: no I/O, tested on its own.
     """
@@ -194,6 +200,7 @@ class SerialLink(SystemIdLink):
         queue_bytes: int = 4096,
         hold: int | None = None,
         created: bool = False,
+        clock: Callable[[], float] = time.monotonic,
     ) -> None:
         self.fleet = fleet
         self.fd = fd
@@ -202,6 +209,9 @@ class SerialLink(SystemIdLink):
         self.created = created
         """True: a pty this process created (``--serial-pty``); False: a device it took."""
         self.hold = hold
+        self.clock = clock
+        """s: the line's clock (the wall clock times the speed-up; the radio queues run on
+        it, the per-vehicle impairments on simulated time)."""
         self.stats = LinkStats()
         self.serial = SerialStats()
         self._index_sysids()
@@ -250,7 +260,7 @@ class SerialLink(SystemIdLink):
             msgs, bad = parse_stream(self.parser, data)
             if bad:
                 fleet.counters["rx_bad"][0] += bad
-            now = fleet.world.time_s
+            now = self.clock()
             for m in msgs:
                 size = len(m.get_msgbuf())
                 if up is None:
@@ -273,7 +283,7 @@ class SerialLink(SystemIdLink):
         dirty = fleet.dirty
         if dirty:
             down, outbox = self.down, fleet.outbox
-            now = fleet.world.time_s
+            now = self.clock() if down is not None else 0.0
             k = self._turn % len(dirty)
             self._turn += 1
             boxes = [(row, outbox[row].frames) for row in dirty[k:] + dirty[:k]]
@@ -296,15 +306,16 @@ class SerialLink(SystemIdLink):
         """The line's tick: what the ground station sent that is through now reaches its
         vehicles, the vehicles' frames go into the line, and what is through goes out."""
         imp = self.impair
+        line = self.clock()
         if self.up is not None:
-            for m, size in self.up.due(now):
+            for m, size in self.up.due(line):
                 self._arrive(m, size)
         if imp is not None:
             for row, payload in imp.up.due(now):
                 self._deliver(row, payload)
         self.flush()
         if self.down is not None:
-            for row, fr in self.down.due(now):
+            for row, fr in self.down.due(self.clock()):
                 self._through(row, fr)
         if imp is not None:
             outbox = self.fleet.outbox

@@ -9,7 +9,9 @@ One process, one thread, one ``select.epoll`` loop:
   so an unsigned flood from another address cannot take the telemetry away).
   :class:`SharedPort` puts all vehicles behind one socket (``--gcs udpout:`` or
   ``udpin:``), told apart by system id as on a real telemetry network; inbound
-  messages are routed by ``target_system`` (0 or none: every vehicle).
+  messages are routed by ``target_system`` (0 or none: every vehicle) in
+  :class:`SystemIdLink`, which :class:`sitl.radio.SerialLink` (every vehicle on one
+  serial line, ``--serial-pty``) shares.
   :class:`TcpVehiclePorts` (``--tcp``) is ArduPilot SITL's way: vehicle i
   listens on TCP ``host:base_port + i`` for one client at a time (pymavlink's
   ``tcp:host:port``); a new client replaces the old one, and after a client

@@ -59,10 +59,11 @@ def test_the_radio_queue_sends_whole_frames_at_the_line_rate_and_drops_new_ones_
 
 # ---- the link in this process ----------------------------------------------------------------
 @contextlib.contextmanager
-def serial_sitl(count: int, *argv: str):
-    """The simulator with ``--serial-pty`` served by a thread of this process."""
+def serial_sitl(count: int, *argv: str, link: str = "--serial-pty"):
+    """The simulator on one serial line (``--serial-pty`` unless ``link`` says otherwise)
+    served by a thread of this process."""
     args = cli.build_parser().parse_args(
-        ["--count", str(count), "--serial-pty", "--layout", "grid", *argv]
+        ["--count", str(count), *link.split(), "--layout", "grid", *argv]
     )
     sim = cli.build(args)
     stop = threading.Event()
@@ -138,7 +139,8 @@ def test_the_ground_stations_serial_connection_flies_commands_over_the_pty():
 
 def test_the_line_toward_the_vehicles_is_rate_limited_too_and_drops_whole_frames():
     """200 commands written at once (9 kB): the line takes --queue-bytes of them, they reach
-    the vehicle one frame time apart, the rest are dropped and counted."""
+    the vehicle one frame time apart (the last about 0.7 s after the write), the rest are
+    dropped and counted."""
     with serial_sitl(1) as sim:
         link = sim.server.link
         conn = mavutil.mavlink_connection(
@@ -168,10 +170,43 @@ def test_the_line_toward_the_vehicles_is_rate_limited_too_and_drops_whole_frames
     up = link.up
     frame = len(burst) // 200
     assert up.frames + up.dropped == 200 and up.dropped > 0
-    assert up.bytes <= 4096  # --queue-bytes, the default
+    # --queue-bytes (the default 4096), plus what went on through the line while the
+    # burst was being read in
+    assert 4096 - frame < up.bytes <= 4096 + 0.25 * BYTES_PER_S
     assert got == up.frames  # every command the line took was answered
-    spread = times[-1] - times[0]
-    assert spread >= 0.8 * (up.bytes - frame) / BYTES_PER_S, (spread, up.bytes)
+    # the last one taken was through the line (bytes / 5760 s after the write) before its
+    # vehicle could answer it (a stalled tick only delays, never hastens, an answer)
+    last = times[-1] - t0
+    assert last >= (up.bytes - frame) / BYTES_PER_S, (last, up.bytes)
+
+
+def test_per_vehicle_loss_and_latency_apply_to_each_frame_after_the_line():
+    """--loss 0.3 --latency-ms 40 on the pty: frames are lost whole (the stream stays
+    clean), the rest arrive, and a command re-sent a few times is answered."""
+    with serial_sitl(2, "--loss", "0.3", "--latency-ms", "40", "--seed", "5") as sim:
+        link = sim.server.link
+        conn = mavutil.mavlink_connection(
+            link.device, baud=57600, source_system=255, source_component=190
+        )
+        try:
+            cmd = mav.MAV_CMD_SET_MESSAGE_INTERVAL
+            answered = []
+            for _ in range(10):
+                conn.mav.command_long_send(1, 1, cmd, 0, 33, 200000, 0, 0, 0, 0, 0)
+                answered = acks(conn, 0.3, cmd)
+                if answered:
+                    break
+            assert answered and answered[0].get_srcSystem() == 1
+            end = time.monotonic() + 1.5
+            while time.monotonic() < end:
+                conn.recv_match(blocking=True, timeout=0.05)
+        finally:
+            conn.close()
+    down, up = link.impair.down.totals(), link.impair.up.totals()
+    assert down.lost > 0 and down.delivered > 0 and up.datagrams > 0
+    assert 0.15 < down.lost / down.datagrams < 0.45  # a frame is the unit of loss
+    assert down.delayed > 0 and down.reordered == 0  # a serial line keeps its order
+    assert sim.fleet.counters["rx_bad"].sum() == 0
 
 
 # ---- the command line --------------------------------------------------------------------
@@ -243,27 +278,45 @@ def test_a_device_that_is_not_a_terminal_is_refused(tmp_path):
         cli.build(args)
 
 
-def test_a_taken_pty_end_serves_the_vehicles_and_its_baud_caps_the_per_vehicle_channels():
-    """--serial-device on one end of a pty pair this test made (as socat makes them); --loss
-    still applies per vehicle, --baud is the line's and not each vehicle's too."""
+def test_a_taken_pty_end_serves_the_vehicles_and_its_baud_is_the_lines_not_each_vehicles():
+    """--serial-device on one end of a pty pair this test made (as socat makes them): the
+    vehicles' frames come out of the other end; --loss still applies per vehicle, --baud
+    is the line's and not each vehicle's too; when the other end goes, the line is given
+    up with one line on stderr and the simulator serves on."""
     master, slave = os.openpty()
+    os.set_blocking(master, False)
+    device = os.ttyname(slave)
     try:
-        args = cli.build_parser().parse_args(
-            ["--count", "2", "--serial-device", os.ttyname(slave), "--baud", "19200",
-             "--loss", "0.2"]
-        )  # fmt: skip
-        sim = cli.build(args)
-        try:
+        extra = ("--baud", "19200", "--loss", "0.2")
+        with serial_sitl(2, *extra, link=f"--serial-device {device}") as sim:
             link = sim.server.link
-            assert link.baud == 19200 and not link.created
-            assert link.impair is not None
+            assert link.baud == 19200 and not link.created and link.device == device
             assert all(s.baud == 0 and s.loss == 0.2 for s in link.impair.down.specs)
-        finally:
-            link.close()
+            parser = mav.MAVLink(None)
+            parser.robust_parsing = True
+            heard: set[int] = set()
+            end = time.monotonic() + 5
+            while heard != {1, 2} and time.monotonic() < end:
+                with contextlib.suppress(BlockingIOError):
+                    for m in parser.parse_buffer(os.read(master, 4096)) or []:
+                        if m.get_type() == "HEARTBEAT":
+                            heard.add(m.get_srcSystem())
+                time.sleep(0.02)
+            assert heard == {1, 2}
+            # the far end goes away (socat ended): the line is given up, not spun on
+            os.close(master)
+            master = -1
+            end = time.monotonic() + 3
+            while not link.hung and time.monotonic() < end:
+                time.sleep(0.02)
+            assert link.hung and link.serial.hangups == 1
+            ticks = sim.server.stats.ticks
+            time.sleep(0.3)  # still serving the clock
+            assert sim.server.stats.ticks > ticks
     finally:
-        os.close(master)
-        with contextlib.suppress(OSError):
-            os.close(slave)
+        for fd in (master, slave):
+            with contextlib.suppress(OSError):
+                os.close(fd)
 
 
 # ---- the ground station's side: a device that falls behind -------------------------------
