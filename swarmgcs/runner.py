@@ -22,9 +22,11 @@ from __future__ import annotations
 import asyncio
 import enum
 import math
+import multiprocessing
 import sys
 import time
 from collections.abc import Callable
+from concurrent.futures import Executor, ProcessPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -59,6 +61,43 @@ DESCENT_POLL_S = 0.5
 """s (mission): how often a descending swarm is checked for touchdown and disarm."""
 REPORT_PERIOD_S = 1.0
 """s (wall): vehicles' messages and arming refusals are printed grouped at most this often."""
+OFF_LOOP_MIN_VEHICLES = 200
+"""Assignments of this many vehicles or more are solved in a worker process (the one
+:func:`assignment_pool`) while the tick loop keeps ticking; smaller ones (dense: about
+10 ms at 200) are solved in the tick, as before, so small missions stay deterministic
+in virtual time. scipy's LAPJVsp (the sparse path) holds the GIL for its whole solve
+(a 30 s solve stalled a 1 ms sleeper in another thread for 30 s), so a thread would not
+free the loop; the process does (bench/assignment_scale.py --stall)."""
+
+_POOL: ProcessPoolExecutor | None = None
+
+
+def assignment_pool() -> ProcessPoolExecutor:
+    """The one worker process that solves large assignments off the event loop: spawned
+    (not forked: the ground station has threads) on first use and kept for the life of
+    the process, so its imports (numpy, scipy: about a second) are paid once."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
+    return _POOL
+
+
+@dataclass
+class _Solving:
+    """An assignment on its way: what it was asked, and its result when it comes."""
+
+    future: asyncio.Future[assignment.Assignment]
+    rows: np.ndarray
+    """(k,) int: the runner's vehicle rows that were assigned (the active ones)."""
+    goals: np.ndarray
+    """(M, 3) m ENU: the goals they were assigned among."""
+    starts: np.ndarray
+    """(N, 3) m ENU: every vehicle's position when it was asked."""
+    shape: str
+    asked_at: float
+    """perf_counter() s when it was asked."""
+    ticks_at: int
+    """status.ticks when it was asked."""
 
 
 class Command(enum.Enum):
@@ -155,6 +194,10 @@ class Runner:
     status: Status = field(default_factory=Status)
     results: list[StageResult] = field(default_factory=list)
     min_separation_m: float = math.inf
+    assign_executor: Executor | None = None
+    """Where assignments are solved: None = in the tick below OFF_LOOP_MIN_VEHICLES, the
+    worker process (:func:`assignment_pool`) from it; an executor given here (a test's
+    thread pool) solves every assignment, of any size, off the loop."""
 
     def __post_init__(self) -> None:
         self.law = self.mission.law
@@ -203,6 +246,9 @@ class Runner:
         for ev in self.gcs.events:
             self._on_link_event(ev)
         self.gcs.subscribe(self._on_link_event)
+        if self.assign_executor is None and len(self.sysids) >= OFF_LOOP_MIN_VEHICLES:
+            # start the worker (and its imports) now, while the swarm takes off
+            assignment_pool().submit(assignment.assign, np.zeros((1, 3)), np.zeros((1, 3)))
 
     # ---- time and events -------------------------------------------------------------
     @property
@@ -869,10 +915,25 @@ class Runner:
         )
 
     async def _formation(self, index: int, stage: FormationStage) -> StageResult:
+        """Assign, then run the law until the formation holds (or the stage times out).
+
+        The assignment is solved off the loop for large swarms (``_assign``): until the
+        first one arrives the swarm holds as the previous stage left it (every tick is
+        still recorded and operator commands still act); a re-assignment (vehicles lost,
+        out or back) lets the others fly on to their present goals meanwhile, the lost
+        one's place simply empty, until the new goals arrive."""
         res = StageResult(stage.name, stage.kind)
         spec = stage.spec(self.mission.path.parent)
         law = self.law
-        members, goals_of, starts = self._assign(spec, self.in_mission())
+        n = len(self.sysids)
+        members = np.zeros(n, dtype=bool)
+        goals_of = np.full((n, 3), np.nan)
+        starts = self.positions()
+        solving: _Solving | None = self._assign(spec, self.in_mission())
+        assigned = False
+        if solving.future.done():  # solved in the tick (a small swarm)
+            members, goals_of, starts = self._assigned(solving)
+            solving, assigned = None, True
         if self.status.paused:  # paused before this stage began: hold where they are now
             self._pause_hold = self.positions().copy()
         start = self.now()
@@ -882,69 +943,91 @@ class Runner:
         rms = math.nan
         ids = np.asarray(self.sysids)
         pacer = self.clock.pacer(law.T)
-        while True:
-            started = time.perf_counter()
-            if await self._handle_requests() == "skip":
-                res.note = "skipped by the operator"
-                res.skipped = True
-                break
-            self._watch_degraded()
-            active = self.in_mission()
-            if not np.array_equal(active, members):
-                left = members & ~active & ~self.degraded_mask()
-                taken = np.isin(ids, list(self.landed_ids))
-                gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
-                if gone and self.mission.safety.on_lost != "continue":
-                    raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
-                out = ids[left & taken].tolist()
-                joined = ids[active & ~members].tolist()
-                what = "; ".join(
-                    f"{label} {compact_ids(group)}"
-                    for label, group in (("lost or out:", gone + out), ("back:", joined))
-                    if group
-                )
-                self.emit(
-                    "reassign",
-                    f"vehicles {what}: re-assigning {int(active.sum())}",
-                    lost=gone,
-                    out=out,
-                    joined=joined,
-                )
-                members, goals_of, starts = self._assign(spec, active)
-            p = self.positions()
-            v = self.velocities()
-            t = self.now()
-            if self.status.paused:
-                paused_s += law.T
-                p_d, v_d = self._pause_hold, np.zeros_like(p)
-            else:
-                q = self.law_positions()
-                ko = self.keep_outs()
-                push = obstacles.keep_out_repulsion(q, ko, law.alpha, law.beta, law.r_s)
-                u = control.formation_velocity(q, v, goals_of, law, members=members, push=push)
-                p_d, v_d = control.setpoints(q, u, law.T)
-            send = members & np.isfinite(p_d).all(axis=1)
-            if send.any():
-                self.gcs.send_setpoints_enu(ids[send], p_d[send], v_d[send])
-            rms = control.rms_formation_error(p, goals_of, members)
-            err = np.linalg.norm(p - goals_of, axis=1)
-            max_err = float(np.nanmax(np.where(members, err, np.nan))) if members.any() else 0.0
-            overshoot = max(overshoot, _overshoot(p, starts, goals_of, members))
-            self._record_tick(p, goals_of, rms=rms, max_err=max_err, sp=(p_d, v_d), v=v)
-            elapsed = t - start - paused_s
-            if rms < stage.tolerance:
-                below_since = t if below_since is None else below_since
-                if t - below_since >= stage.hold:
-                    res.completed = True
-                    res.settle_s = round(below_since - start - paused_s, 2)
+        try:
+            while True:
+                started = time.perf_counter()
+                if await self._handle_requests() == "skip":
+                    res.note = "skipped by the operator"
+                    res.skipped = True
                     break
-            else:
-                below_since = None
-            if elapsed > stage.timeout:
-                res.note = f"timed out after {stage.timeout:g} s at RMS error {rms:.2f} m"
-                break
-            self._progress()
-            await self._next_tick(pacer, started)
+                self._watch_degraded()
+                if solving is not None and solving.future.done():
+                    members, goals_of, starts = self._assigned(solving)
+                    solving, assigned = None, True
+                if not assigned:  # the first assignment is being solved: hold, keep ticking
+                    self._record_tick(self.positions(), None, v=self.velocities())
+                    if self.now() - start > stage.timeout:
+                        res.note = f"timed out after {stage.timeout:g} s waiting for the assignment"
+                        break
+                    self._progress()
+                    await self._next_tick(pacer, started)
+                    continue
+                active = self.in_mission()
+                if solving is not None:  # the others fly on; nothing to one that left
+                    members = members & active
+                elif not np.array_equal(active, members):
+                    left = members & ~active & ~self.degraded_mask()
+                    taken = np.isin(ids, list(self.landed_ids))
+                    gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
+                    if gone and self.mission.safety.on_lost != "continue":
+                        raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
+                    out = ids[left & taken].tolist()
+                    joined = ids[active & ~members].tolist()
+                    what = "; ".join(
+                        f"{label} {compact_ids(group)}"
+                        for label, group in (("lost or out:", gone + out), ("back:", joined))
+                        if group
+                    )
+                    self.emit(
+                        "reassign",
+                        f"vehicles {what}: re-assigning {int(active.sum())}",
+                        lost=gone,
+                        out=out,
+                        joined=joined,
+                    )
+                    solving = self._assign(spec, active)
+                    if solving.future.done():
+                        members, goals_of, starts = self._assigned(solving)
+                        solving = None
+                    else:
+                        members = members & active
+                p = self.positions()
+                v = self.velocities()
+                t = self.now()
+                if self.status.paused:
+                    paused_s += law.T
+                    p_d, v_d = self._pause_hold, np.zeros_like(p)
+                else:
+                    q = self.law_positions()
+                    ko = self.keep_outs()
+                    push = obstacles.keep_out_repulsion(q, ko, law.alpha, law.beta, law.r_s)
+                    u = control.formation_velocity(q, v, goals_of, law, members=members, push=push)
+                    p_d, v_d = control.setpoints(q, u, law.T)
+                send = members & np.isfinite(p_d).all(axis=1)
+                if send.any():
+                    self.gcs.send_setpoints_enu(ids[send], p_d[send], v_d[send])
+                rms = control.rms_formation_error(p, goals_of, members)
+                err = np.linalg.norm(p - goals_of, axis=1)
+                max_err = float(np.nanmax(np.where(members, err, np.nan))) if members.any() else 0.0
+                overshoot = max(overshoot, _overshoot(p, starts, goals_of, members))
+                self._record_tick(p, goals_of, rms=rms, max_err=max_err, sp=(p_d, v_d), v=v)
+                elapsed = t - start - paused_s
+                if rms < stage.tolerance and solving is None:
+                    below_since = t if below_since is None else below_since
+                    if t - below_since >= stage.hold:
+                        res.completed = True
+                        res.settle_s = round(below_since - start - paused_s, 2)
+                        break
+                else:
+                    below_since = None
+                if elapsed > stage.timeout:
+                    res.note = f"timed out after {stage.timeout:g} s at RMS error {rms:.2f} m"
+                    break
+                self._progress()
+                await self._next_tick(pacer, started)
+        finally:
+            if solving is not None:  # the stage ends before its assignment: drop it
+                solving.future.cancel()
         res.final_rms_m = round(rms, 3)
         res.max_overshoot_m = round(overshoot, 3)
         res.duration_s = self.now() - start
@@ -996,30 +1079,57 @@ class Runner:
 
         task.add_done_callback(done)
 
-    def _assign(self, spec: formations.FormationSpec, active: np.ndarray):
-        """Assign the active vehicles to the formation's goals from where they are now."""
+    def _assign(self, spec: formations.FormationSpec, active: np.ndarray) -> _Solving:
+        """Ask for the active vehicles' assignment to the formation's goals from where they
+        are now: solved here below OFF_LOOP_MIN_VEHICLES (the result is then ready),
+        otherwise in the worker process (or ``assign_executor``) while the loop ticks;
+        :meth:`_assigned` takes the result."""
         p = self.positions()
-        n = len(self.sysids)
-        goals_of = np.full((n, 3), np.nan)
-        members = np.zeros(n, dtype=bool)
         rows = np.flatnonzero(active)
         if rows.size == 0:
             raise MissionAbort("no vehicle left to fly", self.mission.safety.end)
         goals = self._goals_clear_of_lost(spec, int(rows.size))
-        a = assignment.assign(p[rows], goals, cost=self.mission.control.cost)
+        args = (p[rows], goals, self.mission.control.cost)
+        loop = asyncio.get_running_loop()
+        executor = self.assign_executor
+        if executor is None and rows.size >= OFF_LOOP_MIN_VEHICLES:
+            executor = assignment_pool()
+        if executor is None:
+            future: asyncio.Future[assignment.Assignment] = loop.create_future()
+            future.set_result(assignment.assign(*args))
+        else:
+            future = loop.run_in_executor(executor, assignment.assign, *args)
+        return _Solving(future, rows, goals, p, spec.shape, time.perf_counter(), self.status.ticks)
+
+    def _assigned(self, solving: _Solving):
+        """The members, each one's goal and the starts of a solved assignment (its
+        events said): (N,) bool, (N, 3) m ENU (NaN: no goal), (N, 3) m ENU."""
+        a = solving.future.result()
+        n = len(self.sysids)
+        goals_of = np.full((n, 3), np.nan)
+        members = np.zeros(n, dtype=bool)
+        rows, goals = solving.rows, solving.goals
         have = a.assigned
         goals_of[rows[have]] = goals[a.goal_of_vehicle[have]]
         members[rows[have]] = True
-        starts = p.copy()
+        starts = solving.starts
         self.status.goals = goals_of
         self.status.starts = starts
         closest = a.closest_approach_m
+        solve_s = time.perf_counter() - solving.asked_at
+        waited = self.status.ticks - solving.ticks_at
+        how = f"{a.method}, {solve_s:.2f} s" + (f", {waited} ticks meanwhile" if waited else "")
         self.emit(
             "assign",
-            f"assigned {int(have.sum())} vehicles to '{spec.shape}' "
-            f"(closest straight-line approach {closest:.2f} m)",
+            f"assigned {int(have.sum())} vehicles to '{solving.shape}' "
+            f"(closest straight-line approach {closest:.2f} m; {how})",
             closest_approach_m=closest,
             goal_of_vehicle=a.goal_of_vehicle.tolist(),
+            method=a.method,
+            k=a.k,
+            solve_s=round(solve_s, 3),
+            ticks_waited=waited,
+            note=a.note,
         )
         if closest < self.mission.safety.abort_separation:
             self.emit(
