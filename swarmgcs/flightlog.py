@@ -307,9 +307,10 @@ def decode_rows(data: bytes, width: int, previous: np.ndarray) -> tuple[np.ndarr
 class FlightLog:
     """Writes one flight's log directory. Use as a context manager or call close().
 
-    ``telemetry_rate`` (Hz of the tlog's stamps, None: every frame) thins the tlog (see
-    :class:`Thinner`); ``record_rate`` (Hz of the rows' ``t``, None: every tick) thins the
-    record; ``compress``: flight.tlog.gz and record.i32.gz, else the plain files.
+    ``telemetry_rate`` (Hz of ``flight_clock``, the mission's seconds, or without it of the
+    stamps' ``clock``; None: every frame) thins the tlog (see :class:`Thinner`);
+    ``record_rate`` (Hz of the rows' ``t``, None: every tick) thins the record;
+    ``compress``: flight.tlog.gz and record.i32.gz, else the plain files.
     ``free_bytes(directory)`` is the free disk space (injectable); ``warn_free_bytes`` the
     level under which it warns; ``on_warning(text, fields)``, called from the writer
     thread, shows a warning (it must then log it as an event itself, as ``Runner.emit``
@@ -325,6 +326,7 @@ class FlightLog:
         stage_names: list[str],
         stage_kinds: list[str] | None = None,
         clock=time.time,
+        flight_clock: Callable[[], float] | None = None,
         telemetry_rate: float | None = None,
         record_rate: float | None = None,
         compress: bool = True,
@@ -337,6 +339,7 @@ class FlightLog:
         self.directory.mkdir(parents=True, exist_ok=True)
         self.n = len(vehicle_ids)
         self.clock = clock
+        self.flight_clock = flight_clock
         self.compress = compress
         self.telemetry_rate = telemetry_rate
         self.record_rate = record_rate
@@ -382,7 +385,7 @@ class FlightLog:
         self.failed: str | None = None
         self._t_start = time.monotonic()
         self._next_row_t = -math.inf
-        self._queue: queue.SimpleQueue[tuple[str, bytes] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[str, bytes, int] | None] = queue.SimpleQueue()
         self._writer = threading.Thread(target=self._write_loop, name="flightlog", daemon=True)
         self._writer.start()
         self._closed = False
@@ -413,7 +416,7 @@ class FlightLog:
             row[at : at + size] = np.nan if block is None else np.asarray(block).reshape(-1)
             at += size
         self.rows += 1
-        self._queue.put(("record", row.tobytes()))
+        self._queue.put(("record", row.tobytes(), 0))
 
     def tlog(self, data: bytes, t: float | None = None) -> None:
         """Whole MAVLink frames (either direction, from any transport), stamped with wall
@@ -423,12 +426,13 @@ class FlightLog:
         the writer thread gives each frame its own timestamp, as the .tlog format (one
         frame per record) requires."""
         stamp = int((self.clock() if t is None else t) * 1e6)
-        self._queue.put(("tlog", struct.pack(">Q", stamp) + bytes(data)))
+        flight = stamp if self.flight_clock is None else int(self.flight_clock() * 1e6)
+        self._queue.put(("tlog", struct.pack(">Q", stamp) + bytes(data), flight))
 
     def event(self, kind: str, **fields: Any) -> None:
         """One runner event: {"t": wall time, "kind": ..., **fields} on its own line."""
         record = {"t": round(self.clock(), 3), "kind": kind, **fields}
-        self._queue.put(("events", (json.dumps(record, default=_jsonable) + "\n").encode()))
+        self._queue.put(("events", (json.dumps(record, default=_jsonable) + "\n").encode(), 0))
 
     # ---- what it holds --------------------------------------------------------------------
     def bytes_written(self) -> int:
@@ -462,15 +466,15 @@ class FlightLog:
             try:
                 item = self._queue.get(timeout=FLUSH_S)
             except queue.Empty:
-                item = ("", b"")
+                item = ("", b"", 0)
             if item is None:
                 break
-            name, data = item
+            name, data, flight_us = item
             if self.failed is not None:
                 continue  # the disk failed us: drain the queue, write nothing
             try:
                 if name == "tlog":
-                    data = self._tlog_records(data)
+                    data = self._tlog_records(data, flight_us)
                     if data:
                         self._files["tlog"].write(data)
                 elif name == "record":
@@ -492,9 +496,10 @@ class FlightLog:
             except OSError as exc:
                 self._write_failed(exc)
 
-    def _tlog_records(self, record: bytes) -> bytes:
-        """[stamp][frame][frame]... -> [stamp][frame][stamp][frame]... of the frames kept;
-        bytes that are not whole frames as they are (never lost)."""
+    def _tlog_records(self, record: bytes, flight_us: int | None = None) -> bytes:
+        """[stamp][frame][frame]... -> [stamp][frame][stamp][frame]... of the frames kept
+        (thinned by ``flight_us``, the flight clock's time; None: the stamp); bytes that are
+        not whole frames as they are (never lost)."""
         stamp, data = record[:8], record[8:]
         sizes = _frame_lengths(data)
         thin = self.thinner
@@ -502,7 +507,7 @@ class FlightLog:
             return record
         if thin is None and len(sizes) <= 1:
             return record
-        stamp_us = struct.unpack(">Q", stamp)[0]
+        stamp_us = struct.unpack(">Q", stamp)[0] if flight_us is None else flight_us
         parts, at = [], 0
         view = memoryview(data)
         for size in sizes:
@@ -651,8 +656,9 @@ ArduPilot with its SRn_ defaults sends more): the estimate's assumption."""
 TLOG_RATIO = 2.4
 """The tlog's gzip ratio (level 1): 2.45 every frame, 2.36 at 2 Hz, 2.61 at 1 Hz (a
 250-vehicle flight)."""
-RECORD_RATIO = 6.0
-"""The record's ratio, float32 rows -> record.i32.gz (bench/log_size.py)."""
+RECORD_RATIO = 7.0
+"""The record's ratio, float32 rows -> record.i32.gz: 8.2 on a 250-vehicle flight, 6.9 on
+the paper's 20 (bench/log_size.py)."""
 STAMP_BYTES = 8
 
 

@@ -13,13 +13,16 @@ from __future__ import annotations
 import argparse
 import asyncio
 import datetime as dt
+import functools
 import math
 import shutil
 import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from swarmgcs import flightlog
 from swarmgcs import mission as mission_mod
@@ -431,36 +434,11 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
         est = log_plan(m, len(ids), plan.rates, signed=key is not None)
         for line in describe_log(m, est, log_dir, _free_bytes(log_dir)):
             print(f"{PROG}: {line}", file=sys.stderr if line.startswith("warning") else sys.stdout)
-        runner: Runner | None = None
-
-        def on_log_warning(text: str, fields: dict) -> None:  # from the log's writer thread
-            def say() -> None:
-                if runner is not None:
-                    runner.emit("warning", text, **fields)  # the log, the TUI, the terminal
-                else:
-                    print(f"{PROG}: warning: {text}", file=sys.stderr, flush=True)
-
-            loop.call_soon_threadsafe(say)
-
-        # the tlog's stamps are wall time: at a speed-up its telemetry comes that much faster
-        wall_rate = est.telemetry_rate * speedup if est.telemetry_rate else None
-        log = FlightLog(
-            log_dir,
-            ids,
-            origin=(frame.lat, frame.lon, frame.alt) if frame else (0.0, 0.0, 0.0),
-            mission_name=m.name,
-            stage_names=[s.name for s in m.stages],
-            stage_kinds=[s.kind for s in m.stages],
-            telemetry_rate=wall_rate,
-            record_rate=m.log.record_rate,
-            compress=m.log.compress,
-            gcs_system_id=m.swarm.gcs_system_id,
-            free_bytes=_free_bytes,
-            warn_free_bytes=int(m.log.warn_free_gb * 1e9),
-            on_warning=on_log_warning,
-        )
+        log_origin = (frame.lat, frame.lon, frame.alt) if frame else (0.0, 0.0, 0.0)
+        log = make_flight_log(m, log_dir, ids, log_origin, est, flight_clock=gcs.now)
         gcs.add_tap(log.tlog)
         runner = Runner(m, gcs, ids, log=log)
+        log.on_warning = warn_through(runner, loop)
 
         def on_signal() -> None:
             nonlocal interrupted
@@ -491,8 +469,7 @@ async def _fly_connected(args, m, urls, networks, speedup, log_dir, sitl, key) -
             for sig in (signal.SIGINT, signal.SIGTERM):
                 loop.remove_signal_handler(sig)
             log.close(locals().get("summary"))
-            if runner is not None:
-                print(f"{PROG}: {describe_log_written(log, runner.now(), est)}")
+            print(f"{PROG}: {describe_log_written(log, runner.now(), est)}")
     from swarmgcs import report
 
     print(report.summary_table(summary))
@@ -531,6 +508,52 @@ def log_plan(
         compress=m.log.compress,
         signed=signed,
     )
+
+
+def make_flight_log(
+    m: mission_mod.Mission,
+    log_dir: Path,
+    ids: list[int],
+    origin: tuple[float, float, float],
+    est: flightlog.LogEstimate,
+    *,
+    free_bytes: Callable[[Path], int] = _free_bytes,
+    clock: Callable[[], float] = time.time,
+    flight_clock: Callable[[], float] | None = None,
+) -> FlightLog:
+    """The flight's log as the mission's [log] and the estimate (its telemetry rate) say.
+    The tlog's stamps are ``clock``'s (wall time); its telemetry is thinned by
+    ``flight_clock`` (the mission's seconds, so a speed-up, or a simulator slower than asked,
+    keeps the same frames per second of flight)."""
+    return FlightLog(
+        log_dir,
+        ids,
+        origin=origin,
+        mission_name=m.name,
+        stage_names=[s.name for s in m.stages],
+        stage_kinds=[s.kind for s in m.stages],
+        clock=clock,
+        flight_clock=flight_clock,
+        telemetry_rate=est.telemetry_rate,
+        record_rate=m.log.record_rate,
+        compress=m.log.compress,
+        gcs_system_id=m.swarm.gcs_system_id,
+        free_bytes=free_bytes,
+        warn_free_bytes=int(m.log.warn_free_gb * 1e9),
+    )
+
+
+def warn_through(
+    runner: Runner, loop: asyncio.AbstractEventLoop
+) -> Callable[[str, dict[str, Any]], None]:
+    """The log's ``on_warning`` (called from its writer thread): the warning goes, on the
+    loop, through ``runner.emit``, so it is an event in the log, a line in the TUI and on the
+    terminal, like the runner's own."""
+
+    def on_warning(text: str, fields: dict[str, Any]) -> None:
+        loop.call_soon_threadsafe(functools.partial(runner.emit, "warning", text, **fields))
+
+    return on_warning
 
 
 def _mb(x: float) -> str:
