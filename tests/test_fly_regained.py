@@ -2,10 +2,11 @@
 ``[safety] on_regained``; heard again on the ground, marked landed. Safety by the
 simulator's truth. The bundled simulator in process, in virtual time.
 
-Vehicle 3's radio goes silent both ways 10 s into a square held 20 m up. The ground
+Vehicle 3's radio goes silent both ways 8 s into a square held 10 m up. The ground
 station finds it lost after 5 s (the others re-form without it, keeping clear of it), and
 its own GCS failsafe (FS_GCS_ENABLE = 5, FS_GCS_TIMEOUT = 5 s) switches it to LAND. Its
-radio comes back 20 s after it went silent, while it is still descending.
+radio comes back 12 s after it went silent, while it is still descending (at 0.5 m/s
+from 10 m), or 30 s after, when it has landed and disarmed.
 """
 
 from __future__ import annotations
@@ -39,14 +40,14 @@ T = 0.1
 {safety}
 [[stage]]
 kind = "takeoff"
-altitude = 10.0
+altitude = 5.0
 timeout = 40.0
 [[stage]]
 kind = "formation"
 name = "square"
 shape = "square"
 spacing = 6.0
-altitude = 20.0
+altitude = 10.0
 tolerance = 0.5
 hold = {hold}
 timeout = 200.0
@@ -55,8 +56,8 @@ kind = "land"
 timeout = 90.0
 """
 ROW = 2  # vehicle 3
-SILENT_AFTER_S = 10.0  # s into the square
-SILENT_FOR_S = 20.0
+SILENT_AFTER_S = 8.0  # s into the square
+SILENT_FOR_S = 12.0
 
 
 async def fly_regaining(path: Path, back_after_s: float = SILENT_FOR_S):
@@ -98,7 +99,7 @@ async def fly_regaining(path: Path, back_after_s: float = SILENT_FOR_S):
         return summary, runner.out.getvalue(), truth
 
 
-def write(tmp_path: Path, safety: str, hold: float = 40.0) -> Path:
+def write(tmp_path: Path, safety: str, hold: float = 25.0) -> Path:
     path = tmp_path / "regained.toml"
     path.write_text(MISSION.format(safety=safety, hold=hold))
     return path
@@ -129,9 +130,9 @@ def test_a_vehicle_heard_again_in_the_air_lands_or_rejoins_by_policy(tmp_path, p
 
 @pytest.mark.slow
 def test_a_vehicle_heard_again_on_the_ground_is_marked_landed(tmp_path):
-    """Silent for 60 s: its failsafe has landed and disarmed it by the time it is heard."""
-    path = write(tmp_path, 'on_regained = "rejoin"', hold=80.0)
-    summary, said, truth = run_virtual(fly_regaining(path, back_after_s=60.0), timeout=900.0)
+    """Silent for 30 s: its failsafe has landed and disarmed it by the time it is heard."""
+    path = write(tmp_path, 'on_regained = "rejoin"', hold=40.0)
+    summary, said, truth = run_virtual(fly_regaining(path, back_after_s=30.0), timeout=900.0)
     assert truth["z_back"] < 0.1, truth
     lost = summary["lost"]["3"]
     assert lost["heard_again"] and lost["outcome"] == "landed", said[-3000:]
