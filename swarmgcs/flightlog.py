@@ -180,32 +180,44 @@ class Thinner:
         self.gcs = gcs_system_id
         self.copies = collections.Counter(i % 256 for i in ids)
         self.n = max(1, len(ids))
-        self._kept: dict[tuple[int, int, int], collections.deque[int]] = {}
+        self._last: dict[int, int] = {}
+        """Key -> the stamp last kept, for a key of one vehicle (the common case)."""
+        self._kept: dict[int, collections.deque[int]] = {}
+        """Key -> the stamps of the last kept frames, for a key shared by several vehicles."""
         self.seen = 0
         self.dropped = 0
 
-    def keep(self, stamp_us: int, frame: bytes | memoryview) -> bool:
-        """Whether to keep this whole frame (MAVLink 1 or 2) stamped ``stamp_us``."""
+    def keep(self, stamp_us: int, frame: bytes | memoryview, at: int = 0) -> bool:
+        """Whether to keep the whole frame (MAVLink 1 or 2) at ``frame[at:]``, stamped
+        ``stamp_us``. The writer's hot path: one call a frame."""
         self.seen += 1
-        if frame[0] == 0xFD:
-            sysid, compid = frame[5], frame[6]
-            msgid = frame[7] | frame[8] << 8 | frame[9] << 16
-            payload, length = 10, frame[1]
+        if frame[at] == 0xFD:
+            sysid, compid = frame[at + 5], frame[at + 6]
+            msgid = frame[at + 7] | frame[at + 8] << 8 | frame[at + 9] << 16
+            payload = at + 10
         else:
-            sysid, compid, msgid = frame[3], frame[4], frame[5]
-            payload, length = 6, frame[1]
-        info = _info(msgid)
-        if info.control and not (sysid == self.gcs and msgid == 0):
+            sysid, compid, msgid = frame[at + 3], frame[at + 4], frame[at + 5]
+            payload = at + 6
+        info = _INFO.get(msgid) or _info(msgid)
+        gcs = sysid == self.gcs
+        if info.control and not (gcs and msgid == 0):
             return True
-        if sysid == self.gcs:
+        if gcs:
             off = info.target_offset
-            if off is not None:
-                target = frame[payload + off] if off < length else 0  # MAVLink 2 trims zeros
-                key, allowance = (target, -1, msgid), self.copies.get(target, 1)
+            if off is not None:  # MAVLink 2 trims trailing zeros: a trimmed target is 0
+                target = frame[payload + off] if off < frame[at + 1] else 0
+                key, allowance = 1 << 48 | target << 32 | msgid, self.copies.get(target, 1)
             else:
-                key, allowance = (sysid, compid, msgid), self.n
+                key, allowance = sysid << 32 | compid << 24 | msgid, self.n
         else:
-            key, allowance = (sysid, compid, msgid), self.copies.get(sysid, 1)
+            key, allowance = sysid << 32 | compid << 24 | msgid, self.copies.get(sysid, 1)
+        if allowance == 1:
+            last = self._last.get(key)
+            if last is None or stamp_us - last >= self.period_us:
+                self._last[key] = stamp_us
+                return True
+            self.dropped += 1
+            return False
         kept = self._kept.get(key)
         if kept is None:
             kept = self._kept[key] = collections.deque()
@@ -509,12 +521,10 @@ class FlightLog:
             return record
         stamp_us = struct.unpack(">Q", stamp)[0] if flight_us is None else flight_us
         parts, at = [], 0
-        view = memoryview(data)
         for size in sizes:
-            frame = view[at : at + size]
-            if thin is None or thin.keep(stamp_us, frame):
+            if thin is None or thin.keep(stamp_us, data, at):
                 parts.append(stamp)
-                parts.append(frame)
+                parts.append(data[at : at + size])
             at += size
         return b"".join(parts)
 

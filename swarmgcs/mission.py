@@ -464,7 +464,7 @@ class LogSettings:
 
     compress: bool = True
     """gzip the tlog and the record as they are written (flight.tlog.gz, record.i32.gz, the
-    record in mm); false: the plain flight.tlog and record.f32 (about 4x the disk)."""
+    record in mm); false: the plain flight.tlog and record.f32 (about 3x the disk)."""
     telemetry_rate: float | None = field(default=None, metadata={"min": 0.0})
     """Hz: keep the telemetry in the tlog (positions, attitude, status, the setpoints sent,
     our HEARTBEATs) at most this often per vehicle and message type; 0: every frame.

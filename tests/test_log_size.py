@@ -10,6 +10,10 @@ import asyncio
 import dataclasses
 import io
 import json
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +25,7 @@ from swarmgcs import flightlog, fly, report
 from swarmgcs import mission as mission_mod
 from swarmgcs.flightlog import open_tlog, read_events, read_record
 from swarmgcs.link.gcs import GroundStation
+from swarmgcs.link.ports import free_udp_block
 from swarmgcs.runner import Runner
 
 MISSION = """
@@ -55,6 +60,7 @@ timeout = 60.0
 RATES = {"GLOBAL_POSITION_INT": 20.0, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0,
          "EXTENDED_SYS_STATE": 2.0}  # fmt: skip
 """What ``fly`` asks of each vehicle at T = 0.1 s on a network (mission.plan_streams)."""
+ROOT = Path(__file__).resolve().parents[1]
 EPOCH = 1.7e9
 """s: the tlog's stamps are the virtual clock's, from here (pymavlink wants a Unix time)."""
 
@@ -236,3 +242,50 @@ def test_fly_states_the_size_per_hour_and_warns_when_the_disk_is_short(tmp_path)
     assert short[1].startswith("warning: the free space holds about 1 min of this log and the")
     hour = fly.describe_log(m, est, tmp_path, int(est.bytes_s * 1800))  # half an hour
     assert hour[1] == "warning: the free space holds about 30 min of this log"
+
+
+@pytest.mark.slow  # real time over UDP: the embedded SITL
+@pytest.mark.timeout(180)
+def test_the_log_of_a_ground_station_killed_mid_flight_reads_back_to_near_the_kill(tmp_path):
+    """`swarmgcs fly` gets SIGKILL in the formation stage: its compressed tlog and record,
+    never closed (no gzip trailer), read back to within about a second of the kill."""
+    mission = write(tmp_path)
+    text = mission.read_text().replace("seed = 2", f"seed = 2\nbase_port = {_port()}")
+    mission.write_text(text)
+    fly_proc = subprocess.Popen(
+        [sys.executable, "-m", "swarmgcs", "fly", str(mission), "--log-dir", str(tmp_path / "f"),
+         "--no-report"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, cwd=ROOT,
+    )  # fmt: skip
+    assert fly_proc.stdout is not None
+    said, last_t = [], None
+    try:
+        for line in fly_proc.stdout:
+            said.append(line)
+            if line.startswith("[") and " square " in line:
+                last_t = float(line[1:].split("s]")[0])
+                if last_t > 12.0:  # several seconds into the formation stage
+                    break
+        else:
+            raise AssertionError("".join(said[-30:]))
+        fly_proc.send_signal(signal.SIGKILL)
+        killed = time.time()
+        fly_proc.wait(10)
+    finally:
+        if fly_proc.poll() is None:
+            fly_proc.kill()
+    (flight,) = (tmp_path / "f").iterdir()
+    rec = read_record(flight)
+    assert rec.scalars["t"][-1] > last_t - 1.5
+    reader = open_tlog(flight)
+    kinds, stamp = {}, 0.0
+    while (m := reader.recv_msg()) is not None:
+        kinds[m.get_type()] = kinds.get(m.get_type(), 0) + 1
+        stamp = m._timestamp
+    assert "BAD_DATA" not in kinds and kinds["SET_POSITION_TARGET_GLOBAL_INT"] > 6 * 10 * 3
+    assert killed - stamp < 1.5
+    assert [e["kind"] for e in read_events(flight)][:1] == ["stage"]
+
+
+def _port() -> int:
+    return free_udp_block(6, 28600)
