@@ -234,8 +234,8 @@ class Thinner:
 
 # ---- the files' sinks -------------------------------------------------------------------
 class _Plain:
-    def __init__(self, path: Path) -> None:
-        self.f = open(path, "ab")  # noqa: SIM115
+    def __init__(self, path: Path, mode: str = "ab") -> None:
+        self.f = open(path, mode)  # noqa: SIM115
         self.written = 0
 
     def write(self, data: bytes) -> None:
@@ -253,8 +253,8 @@ class _Gzip(_Plain):
     """A gzip member written as it goes: each flush is a zlib sync point, so what was
     flushed decompresses even if the process dies before the trailer."""
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
+    def __init__(self, path: Path, mode: str = "ab") -> None:
+        super().__init__(path, mode)
         self.z = zlib.compressobj(ZLIB_LEVEL, zlib.DEFLATED, 16 + zlib.MAX_WBITS)
         self.dirty = False
         self.raw = 0
@@ -379,7 +379,11 @@ class FlightLog:
         (self.directory / "record.json").write_text(json.dumps(header, indent=1))
         sink = _Gzip if compress else _Plain
         self._files: dict[str, _Plain] = {
-            "record": sink(self.directory / (RECORD_GZ if compress else RECORD_PLAIN)),
+            # the compressed record is one chain of row differences from its record.json's
+            # first row: a log written again in the same directory starts it anew
+            "record": _Gzip(self.directory / RECORD_GZ, "wb")
+            if compress
+            else _Plain(self.directory / RECORD_PLAIN),
             "tlog": sink(self.directory / (TLOG_GZ if compress else TLOG_PLAIN)),
             "events": _Plain(self.directory / "events.jsonl"),
         }

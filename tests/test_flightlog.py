@@ -355,3 +355,21 @@ def test_the_estimate_thins_to_fit_the_budget():
     plain = flightlog.estimate(250, 0.1, rates, compress=False)
     packed = flightlog.estimate(250, 0.1, rates)
     assert plain.bytes_s > 2.4 * packed.bytes_s
+
+
+def test_a_second_log_in_the_same_directory_reads_back(tmp_path):
+    """The tlog gains a second gzip member (both read); the record is the new one's."""
+    mav = _frames(1)
+    for run in range(2):
+        log = _log(tmp_path)
+        log.tlog(mavlink.MAVLink_heartbeat_message(2, 3, 81, run, 3, 3).pack(mav), t=10.0 + run)
+        for k in range(3):
+            log.tick(k * 0.1, 0, 0, 0, 0, position=np.full((3, 3), 100.0 * run + k))
+        log.close()
+    reader = open_tlog(tmp_path)
+    modes = []
+    while (m := reader.recv_match(type="HEARTBEAT")) is not None:
+        modes.append(m.custom_mode)
+    assert modes == [0, 1]
+    pos = read_record(tmp_path).blocks["position"]
+    np.testing.assert_allclose(pos[:, 0, 0], [100.0, 101.0, 102.0], atol=1e-3)
