@@ -16,12 +16,14 @@ air included) that drops whole new frames when it is full, as a radio's buffer d
 frame reaches the far end (is written into the terminal, or handled by its vehicle) at
 the first tick at or after the moment its last byte is through, so the bytes the ground
 station reads in any window of ``t`` seconds are at most ``baud / 10 * t`` plus a tick's
-worth. The line's clock is the wall clock times ``--speedup`` (:attr:`SerialLink.clock`),
+worth. The line's clock is the wall clock times ``--speedup`` (:meth:`SerialLink.clock`),
 not the simulated time: a simulator that falls behind and then catches up (ticks back to
 back, up to a quarter of a second of simulated time) would otherwise send that burst
-faster than the line can; a real radio does not wait for its autopilot either. At x1 the
-line runs exactly at its baud rate per wall second; at ``--speedup X`` X times faster,
-as the vehicles' streams.
+faster than the line can. And when this process is stalled (a busy machine) for longer
+than :data:`STALL_S` between two ticks, the line counts as paused for the rest of the
+stall: what fell due meanwhile goes on at the line's rate afterwards, later, instead of
+all at once. At x1 the line runs at its baud rate per wall second; at ``--speedup X`` X
+times faster, as the vehicles' streams.
 
 Inbound bytes are a stream: one parser keeps a partial frame until the rest arrives
 (:func:`sitl.server.parse_stream`); each message is routed by ``target_system``
@@ -70,6 +72,9 @@ from sitl.vehicle import Fleet
 
 DEFAULT_BAUD = 57600
 """bit/s of a serial link when no --baud is given: a SiK telemetry radio's usual rate."""
+STALL_S = 0.05
+"""s of the line's clock: a gap between two ticks longer than this is a stalled process,
+and the line is taken to have paused for the rest of it (no burst afterwards)."""
 MAX_PENDING = 4096
 """bytes: through the line but not yet taken by the terminal (its reader is not reading);
 past it, whole new frames are dropped (``unread``)."""
@@ -209,9 +214,11 @@ class SerialLink(SystemIdLink):
         self.created = created
         """True: a pty this process created (``--serial-pty``); False: a device it took."""
         self.hold = hold
-        self.clock = clock
-        """s: the line's clock (the wall clock times the speed-up; the radio queues run on
-        it, the per-vehicle impairments on simulated time)."""
+        self._wall = clock
+        self._paused = 0.0
+        """s the line stood still while this process was stalled."""
+        self._last_seen: float | None = None
+        """``clock`` when the line's clock was last read (every tick at least)."""
         self.stats = LinkStats()
         self.serial = SerialStats()
         self._index_sysids()
@@ -226,6 +233,17 @@ class SerialLink(SystemIdLink):
         self._turn = 0
         self._poller: select.epoll | None = None
         self.hung = False
+
+    def clock(self) -> float:
+        """s: the line's clock: ``clock`` (the wall clock times the speed-up) less the time
+        the line stood still during stalls (a gap of more than STALL_S since it was last
+        read: the server reads it every tick). The radio queues run on it; the per-vehicle
+        impairments on simulated time."""
+        wall = self._wall()
+        last, self._last_seen = self._last_seen, wall
+        if last is not None and wall - last > STALL_S:  # stalled: the line paused too
+            self._paused += wall - last - STALL_S
+        return wall - self._paused
 
     @property
     def url(self) -> str:
@@ -306,9 +324,8 @@ class SerialLink(SystemIdLink):
         """The line's tick: what the ground station sent that is through now reaches its
         vehicles, the vehicles' frames go into the line, and what is through goes out."""
         imp = self.impair
-        line = self.clock()
         if self.up is not None:
-            for m, size in self.up.due(line):
+            for m, size in self.up.due(self.clock()):
                 self._arrive(m, size)
         if imp is not None:
             for row, payload in imp.up.due(now):

@@ -40,9 +40,10 @@ STOP = re.compile(r"serial (\d+) frames dropped down, (\d+) up \(queue full\), (
 BYTES_PER_S = 57600 / 10
 MAX_FRAME = 280
 """bytes: the longest MAVLink 2 frame (signed)."""
-TICK_BYTES = BYTES_PER_S * 0.01
-"""What the line carries in one 10 ms tick: a frame is written at the first tick at or after
-its last byte is through."""
+LATE_BYTES = BYTES_PER_S * radio.STALL_S
+"""What the line carries while the simulator is late by up to STALL_S (a frame is written
+at the first tick at or after its last byte is through; a longer stall pauses the line):
+what a reader may get at once beyond the rate, on a busy machine."""
 
 
 # ---- the line, pure ----------------------------------------------------------------------
@@ -55,6 +56,23 @@ def test_the_radio_queue_sends_whole_frames_at_the_line_rate_and_drops_new_ones_
     assert q.due(50 / BYTES_PER_S) == [0]
     assert q.due(1.0) == [1, 2, 3]  # in order, each 50 / 5760 s after the one before
     assert q.offer(1.0, 50, 6) and q.due(1.0 + 50 / BYTES_PER_S) == [6]
+
+
+def test_a_stalled_simulator_pauses_its_line_instead_of_bursting_afterwards():
+    args = cli.build_parser().parse_args(["--count", "1", "--serial-pty"])
+    link = cli.build(args).server.link
+    try:
+        wall = [100.0]
+        link._wall = lambda: wall[0]
+        assert link.clock() == 100.0
+        wall[0] = 100.04  # a late tick: the line runs on
+        assert link.clock() == pytest.approx(100.04)
+        wall[0] = 101.04  # stalled for a second: the line ran STALL_S of it
+        assert link.clock() == pytest.approx(100.04 + radio.STALL_S)
+        wall[0] = 101.05
+        assert link.clock() == pytest.approx(100.05 + radio.STALL_S)
+    finally:
+        link.close()
 
 
 # ---- the link in this process ----------------------------------------------------------------
@@ -240,7 +258,9 @@ def test_the_printed_pty_is_served_no_faster_than_its_baud_rate_and_overflow_is_
             t = time.monotonic() - t0
         finally:
             port.close()
-        assert n <= BYTES_PER_S * t + MAX_FRAME + TICK_BYTES, (n, t)
+        # one frame over the rate on an idle machine (17,795 B in 3.08 s here); a tick the
+        # loaded machine delays lets at most STALL_S of the line out at once
+        assert n <= BYTES_PER_S * t + MAX_FRAME + LATE_BYTES, (n, t)
         assert n >= 0.7 * BYTES_PER_S * t, (n, t)  # busy all the time: the streams exceed it
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=15)
