@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import functools
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -795,17 +796,26 @@ def plan_streams(
         f"at 0.5 Hz, {len(UNNEEDED_STREAMS)} unneeded streams turned off"
     )
     if need > usable:
-        t = period_s
-        while (
-            t < 60.0
-            and max(
-                link_budget_bytes_per_s(n, t, signed)[0],
-                stream_bytes_per_s(n, {**lean, "GLOBAL_POSITION_INT": 1.0 / t}, signed),
+
+        def fits(t: float) -> bool:
+            return (
+                max(
+                    link_budget_bytes_per_s(n, t, signed)[0],
+                    stream_bytes_per_s(n, {**lean, "GLOBAL_POSITION_INT": 1.0 / t}, signed),
+                )
+                <= usable
             )
-            > usable
-        ):
-            t *= 1.25
-        note += f"; still too much: T = {t:.2g} s would fit"
+
+        lo, hi = period_s, period_s
+        while hi < 60.0 and not fits(hi):
+            lo, hi = hi, hi * 1.25
+        for _ in range(30):  # the smallest T that fits, to 1 ms
+            if hi - lo < 1e-3:
+                break
+            mid = 0.5 * (lo + hi)
+            lo, hi = (lo, mid) if fits(mid) else (mid, hi)
+        t = math.ceil(hi * 100.0 - 1e-9) / 100.0  # said to 10 ms, rounded up: it still fits
+        note += f"; still too much: T = {t:g} s would fit"
     return StreamPlan(lean, True, note)
 
 

@@ -158,7 +158,12 @@ def test_a_tight_radio_gets_only_the_streams_the_mission_reads():
     fast = mission.plan_streams(20, 0.1, radio)
     assert fast.tight and "still too much: T = " in fast.note
     t_fit = float(fast.note.rsplit("T = ", 1)[1].split(" s")[0])
-    assert 0.3 < t_fit < 1.0
-    assert mission.stream_bytes_per_s(20, {**fast.rates, "GLOBAL_POSITION_INT": 1 / t_fit}) <= (
-        0.8 * radio
-    )
+    assert 0.25 < t_fit < 0.35
+
+    def need(t: float) -> float:
+        up = mission.link_budget_bytes_per_s(20, t)[0]
+        return max(up, mission.stream_bytes_per_s(20, {**fast.rates, "GLOBAL_POSITION_INT": 1 / t}))
+
+    # the smallest T that fits, said to 10 ms and rounded up (it once said 0.31 s for
+    # 0.305 s, just past the law's stability limit of 0.306 s at the paper's gains)
+    assert need(t_fit) <= 0.8 * radio < need(t_fit - 0.01)
