@@ -64,11 +64,13 @@ DENSE_MAX = 400
 bench/assignment_scale.py), sparse above."""
 SPARSE_K = 16
 """Goals per vehicle in the sparse graph at first (the nearest, in the candidate frame)."""
-SPARSE_K_MAX = 256
-"""The most goals per vehicle the sparse graph grows to; still too thin, it falls back to
-dense."""
+SPARSE_K_MAX = 64
+"""The most goals per vehicle the sparse graph grows to (see SPARSE_OUTSIDE_FALLBACK)."""
 REPAIR_ROUNDS = 8
 """Rounds of the sparse path's CAPT repair (swap edges added) before falling back to dense."""
+REPAIR_MAX_FRACTION = 0.01
+"""More close pairs worth swapping than this fraction of the vehicles: the sparse result is
+far from the optimum (each round only about halves them), so dense at once."""
 COST_QUANTUM = 1e-3
 """m^2 (squared) or m (distance): the sparse solver sees each edge's cost, less its row's
 least, rounded to max(COST_QUANTUM, COST_QUANTUM_REL * the seed's mean edge cost)
@@ -81,7 +83,10 @@ SPARSE_K_GROWTH = 4
 """Factor k grows by when the sparse graph is too thin (see SPARSE_OUTSIDE_MAX)."""
 SPARSE_OUTSIDE_MAX = 0.01
 """The graph is too thin when more than this fraction of the vehicles need a goal beyond
-their k nearest (a seed edge) in its optimum."""
+their k nearest (a seed edge) in its optimum: k grows."""
+SPARSE_OUTSIDE_FALLBACK = 0.05
+"""At SPARSE_K_MAX, more than this fraction needing a seed edge falls back to dense (the
+graph does not fit the layout); fewer are accepted."""
 NORMALISE_MIN_RATIO = 0.9
 """The candidate frame is normalised (see _candidate_frame) when the smaller side has at
 least this fraction of the larger's points."""
@@ -412,15 +417,17 @@ def _sparse(a: np.ndarray, g: np.ndarray, cost: str) -> tuple[np.ndarray, int, i
     (:func:`_seed`), so it always has one. LAPJVsp solves it exactly (to COST_QUANTUM).
     If its solution gives more than SPARSE_OUTSIDE_MAX of the vehicles a seed edge
     outside their k nearest, the graph was too thin: k grows SPARSE_K_GROWTH-fold, up
-    to SPARSE_K_MAX, then dense. (The few that may keep a seed edge get the best goal
-    left to them: the seed's leftovers are solved exactly.)
+    to SPARSE_K_MAX; there more than SPARSE_OUTSIDE_FALLBACK falls back to dense. (The
+    few that keep a seed edge get the best goal left to them: the seed's leftovers are
+    solved exactly.)
 
     CAPT repair (squared cost): for a pair of assigned vehicles whose goals are not
     worth swapping, (a_i - a_j) . (b_i - b_j) >= 0, the paths stay at least
     |da| |db| / sqrt(|da|^2 + |db|^2) >= D / sqrt(2) apart. So any pair that comes
     closer than D / sqrt(2) would be cheaper swapped; both swap edges are added to
     the graph and it is solved again (the current solution is in the graph, so the
-    total never grows), until no such pair is left, or REPAIR_ROUNDS, then dense.
+    total never grows), until no such pair is left; after REPAIR_ROUNDS, or at once
+    with more than REPAIR_MAX_FRACTION of N such pairs, dense.
     """
     n, m = a.shape[0], g.shape[0]
     flip = n > m  # LAPJVsp wants no more rows than columns: then goals are the rows
@@ -439,6 +446,8 @@ def _sparse(a: np.ndarray, g: np.ndarray, cost: str) -> tuple[np.ndarray, int, i
         if outside <= SPARSE_OUTSIDE_MAX * nr:
             break
         if k >= min(SPARSE_K_MAX, nc):
+            if outside <= SPARSE_OUTSIDE_FALLBACK * nr:
+                break
             raise _FallbackError(f"{outside} vehicles need a goal beyond their {k} nearest")
         k = min(SPARSE_K_GROWTH * k, SPARSE_K_MAX, nc)
 
@@ -469,6 +478,8 @@ def _sparse(a: np.ndarray, g: np.ndarray, cost: str) -> tuple[np.ndarray, int, i
             raise _FallbackError(
                 f"{i.size} close pairs still worth swapping after {repairs} repairs"
             )
+        if i.size > REPAIR_MAX_FRACTION * n:
+            raise _FallbackError(f"{i.size} close pairs worth swapping: far from the optimum")
         repairs += 1
         if flip:  # rows are goals: goal of j -> vehicle i, goal of i -> vehicle j
             new_r, new_c = np.concatenate([gov[j], gov[i]]), np.concatenate([i, j])
