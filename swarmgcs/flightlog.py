@@ -670,9 +670,10 @@ ArduPilot with its SRn_ defaults sends more): the estimate's assumption."""
 TLOG_RATIO = 2.4
 """The tlog's gzip ratio (level 1): 2.45 every frame, 2.36 at 2 Hz, 2.61 at 1 Hz (a
 250-vehicle flight)."""
-RECORD_RATIO = 7.0
-"""The record's ratio, float32 rows -> record.i32.gz: 8.2 on a 250-vehicle flight, 6.9 on
-the paper's 20 (bench/log_size.py)."""
+RECORD_RATIO = 8.0
+"""The record's ratio, float32 rows -> record.i32.gz: 8.2 on a 250-vehicle flight (a ring
+formed from random starts), 16.5 on 1,000 holding a grid for 8 minutes, 6.9 on the paper's
+20 (bench/log_size.py)."""
 STAMP_BYTES = 8
 
 

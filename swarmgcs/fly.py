@@ -551,7 +551,10 @@ def warn_through(
     terminal, like the runner's own."""
 
     def on_warning(text: str, fields: dict[str, Any]) -> None:
-        loop.call_soon_threadsafe(functools.partial(runner.emit, "warning", text, **fields))
+        try:
+            loop.call_soon_threadsafe(functools.partial(runner.emit, "warning", text, **fields))
+        except RuntimeError:  # the loop is closed: the flight is over, say it here
+            print(f"{PROG}: warning: {text}", file=sys.stderr, flush=True)
 
     return on_warning
 
