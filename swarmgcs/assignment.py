@@ -28,7 +28,7 @@ pairs, sparse above):
              separation holds pair by pair only at a pair's own optimum, the sparse
              result is repaired until no two vehicles that come closer than
              D / sqrt(2) (D: the smallest separation of the starts and of the ends)
-             could swap goals for less (squared cost only): it then keeps CAPT's
+             could swap goals for less: with the squared cost it then keeps CAPT's
              guarantee (starts and goals 2 sqrt(2) R apart -> no contact) even where
              it is not optimal. Anything it cannot settle falls back to dense.
 
@@ -59,9 +59,10 @@ COSTS = ("squared", "distance")
 """Assignment cost names: sum of squared distances (CAPT, default) or of distances (eq. 1)."""
 METHODS = ("auto", "dense", "sparse")
 """Assignment methods: ``auto`` (dense up to DENSE_MAX pairs, else sparse), or either."""
-DENSE_MAX = 400
-"""``auto`` solves dense while min(N, M) is at most this (measured crossover:
-bench/assignment_scale.py), sparse above."""
+DENSE_MAX = 1000
+"""``auto`` solves dense while min(N, M) is at most this, sparse above. Measured
+(bench/assignment_scale.py): sparse is faster from about 300 vehicles onto a grid but only
+from 1,000-2,000 onto a circle, and dense, exact, takes at most 0.3 s CPU up to 1,000."""
 SPARSE_K = 16
 """Goals per vehicle in the sparse graph at first (the nearest, in the candidate frame)."""
 SPARSE_K_MAX = 64
@@ -315,12 +316,13 @@ def _candidate_frame(rows: np.ndarray, cols: np.ndarray, cost: str) -> np.ndarra
     depends on phi), so the optimum is the same. The columns are therefore shifted to
     the rows' centroid and scaled to their RMS radius: a formation laid out 300 m away,
     or larger than the swarm on the ground, then has each vehicle's nearest goals where
-    its optimal goal is likely to be. Otherwise (the paper's distance cost, or sides
-    far from equal) the columns are used as they are; either way this only chooses
-    the graph's edges, whose costs stay the true ones.
+    its optimal goal is likely to be. For the paper's distance cost the optimum does
+    change, but the same frame is still the better guess (at 2,000 onto a grid: loss
+    1.4e-3 in the raw frame). With sides far from equal the columns are used as they
+    are. Either way this only chooses the graph's edges, whose costs stay the true ones.
     """
     nr, nc = rows.shape[0], cols.shape[0]
-    if cost != "squared" or min(nr, nc) < NORMALISE_MIN_RATIO * max(nr, nc):
+    if min(nr, nc) < NORMALISE_MIN_RATIO * max(nr, nc):
         return cols
     cr, cc = rows.mean(axis=0), cols.mean(axis=0)
     rr = math.sqrt(float(((rows - cr) ** 2).sum(1).mean()))
@@ -421,13 +423,16 @@ def _sparse(a: np.ndarray, g: np.ndarray, cost: str) -> tuple[np.ndarray, int, i
     few that keep a seed edge get the best goal left to them: the seed's leftovers are
     solved exactly.)
 
-    CAPT repair (squared cost): for a pair of assigned vehicles whose goals are not
-    worth swapping, (a_i - a_j) . (b_i - b_j) >= 0, the paths stay at least
+    CAPT repair: with the squared cost, for a pair of assigned vehicles whose goals are
+    not worth swapping, (a_i - a_j) . (b_i - b_j) >= 0, the paths stay at least
     |da| |db| / sqrt(|da|^2 + |db|^2) >= D / sqrt(2) apart. So any pair that comes
     closer than D / sqrt(2) would be cheaper swapped; both swap edges are added to
     the graph and it is solved again (the current solution is in the graph, so the
     total never grows), until no such pair is left; after REPAIR_ROUNDS, or at once
-    with more than REPAIR_MAX_FRACTION of N such pairs, dense.
+    with more than REPAIR_MAX_FRACTION of N such pairs, dense. The paper's distance
+    cost gets the same repair of the close pairs worth swapping by its own cost, but
+    without a bound: pairs not worth swapping may still pass close, as its dense
+    optimum's may.
     """
     n, m = a.shape[0], g.shape[0]
     flip = n > m  # LAPJVsp wants no more rows than columns: then goals are the rows
@@ -465,13 +470,15 @@ def _sparse(a: np.ndarray, g: np.ndarray, cost: str) -> tuple[np.ndarray, int, i
         ends = a.copy()
         ends[have] = g[gov[have]]
         near = _near_pairs(a, ends) if n >= 2 else None
-        if near is None or cost != "squared":
+        if near is None:
             return gov, k, repairs, near
         i, j, dist, _s, upper = near
         close = (dist < upper / math.sqrt(2.0) * (1.0 - 1e-9)) & have[i] & have[j]
         i, j = i[close], j[close]
-        dot = ((a[i] - a[j]) * (ends[i] - ends[j])).sum(1)
-        i, j = i[dot < 0.0], j[dot < 0.0]
+        kept = _pair_cost(a[i], ends[i], cost) + _pair_cost(a[j], ends[j], cost)
+        swapped = _pair_cost(a[i], ends[j], cost) + _pair_cost(a[j], ends[i], cost)
+        worth = swapped < kept - 1e-9 * np.maximum(kept, 1.0)  # squared: (da . db) < 0
+        i, j = i[worth], j[worth]
         if i.size == 0:
             return gov, k, repairs, near
         if repairs == REPAIR_ROUNDS:
