@@ -22,15 +22,54 @@ between wake-ups: the solve called in the loop, in a thread (asyncio.to_thread),
 the runner's worker process (runner.assignment_pool), for each method.
 
 Measured 2026-12-20 on the project's 2-core machine while other sessions ran their
-test suites on it (load average 5-7 on 2 cores: wall times are 2-4x the CPU times and
-vary run to run; CPU seconds, the median of 3, are the steadier figure). Columns: wall
-s / CPU s dense, wall s / CPU s sparse, loss, closest m dense / sparse, k, repairs.
+test suites on it (load average 2-7: wall times are up to 2-4x the CPU times and vary
+run to run; the CPU seconds are the steadier figure). ``python3 bench/assignment_scale.py``
+(median of 3; "auto" is what ``method="auto"`` picks):
 
-(the table is filled in below from the run it names)
+        N layout           dense wall/cpu s  sparse wall/cpu s   loss  closest m d/s   k rep
+      250 ground->grid       0.005 /  0.005     0.006 /  0.006      0   2.83 /  2.83  16  0
+      250 ground->circle     0.009 /  0.009     0.011 /  0.011 1.3e-4   2.73 /  2.73  16  0
+      250 grid->circle       0.008 /  0.008     0.011 /  0.011 1.5e-5   3.54 /  3.54  16  0
+      500 ground->grid       0.021 /  0.025     0.027 /  0.012      0   2.66 /  2.66  16  0
+      500 ground->circle     0.105 /  0.053     0.108 /  0.071      0   2.68 /  2.68  64  0
+      500 grid->circle       0.113 /  0.103     0.088 /  0.084 2.8e-5   3.55 /  3.55  16  2
+     1000 ground->grid       0.149 /  0.152     0.047 /  0.032      0   2.79 /  2.79  16  0
+     1000 ground->circle     0.223 /  0.172     0.302 /  0.207 5.2e-6   2.66 /  2.66  64  1
+     1000 grid->circle       0.235 /  0.187     0.189 /  0.127 2.0e-6   3.54 /  3.54  64  0
+     2000 ground->grid       1.466 /  1.043     0.129 /  0.120      0   2.59 /  2.59  16  0
+     2000 ground->circle     1.189 /  0.697     0.659 /  0.488 2.0e-5   2.59 /  2.59  64  0
+     2000 grid->circle       1.152 /  0.724     0.589 /  0.413 8.2e-6   3.54 /  3.54  64  0
+     5000 ground->grid      16.314 / 14.343     0.628 /  0.627 4.6e-7   2.63 /  2.60  16  0
+     5000 ground->circle     9.453 /  9.292    13.953 / 13.504   (fell back: 1547 close pairs)
+     5000 grid->circle       8.906 /  8.184    23.966 / 10.363   (fell back: 2447 close pairs)
 
-Stall (``--stall 2000``), the loop's longest gap while one assignment is solved:
+auto is dense up to 1,000 (DENSE_MAX), sparse above. ``--sizes 2000 --repeat 5``, the
+target (2,000 in at most 1 s, the whole call): sparse 0.169 / 0.127 (grid), 0.585 / 0.448
+(ground->circle), 0.633 / 0.474 (grid->circle) wall / CPU s; dense 2.007 / 0.993, 1.286 /
+0.746, 1.202 / 0.822. With the paper's cost (``--cost distance --sizes 1000 2000
+--repeat 1``) at 2,000: grid loss 0 (0.147 / 0.089 s), ground->circle 1.1e-5 (closest
+2.52 m, dense 2.59 m), grid->circle fell back to dense (25 close pairs worth swapping;
+1.72 / 1.15 s against dense's 0.95 / 0.70 s).
 
-(filled in below)
+``--stall 2000``, the loop's longest gap between 5 ms sleeps while one assignment runs
+(two runs, loaded; the solve's wall time beside it):
+
+    ground->grid    dense   in the loop 1740-2031 ms (1.7-2.0 s)  thread 14-104 ms
+                            process 20-180 ms
+                    sparse  in the loop 179-258 ms (0.18-0.25 s)  thread 93-155 ms
+                            process 11-12 ms
+    ground->circle  dense   in the loop 1418-1463 ms              thread 16-184 ms
+                            process 19-195 ms
+                    sparse  in the loop 629-782 ms (0.63-0.78 s)  thread 170-185 ms
+                            process 13-18 ms
+
+linear_sum_assignment releases the GIL (a thread frees the loop but for the cost matrix
+and the closest approach); scipy's LAPJVsp does not (a thread stalls the loop for the
+whole solve: a 30 s solve once stalled a 1 ms sleeper for 30 s). The worker process
+frees the loop for both; its worst gaps (180-195 ms, dense, in the first run only) came
+while the machine's two cores were taken by the worker and others' tests. Around the solve
+the runner's loop itself lays out the goals (formations.goals at 2,000: 2-4 ms) and takes
+the result (a few ms); swarmgcs.runner.OFF_LOOP_MIN_VEHICLES sends 200 and more there.
 """
 
 from __future__ import annotations

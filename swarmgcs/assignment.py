@@ -16,21 +16,27 @@ pairs, sparse above):
 
 ``dense``    ``scipy.optimize.linear_sum_assignment`` on the full (N, M) cost matrix:
              exact, but O(N^3) in time and N*M doubles in memory (0.64 s at 2,000 and
-             4.8 s at 5,000 on the project's machine, unloaded; bench/assignment_scale.py).
+             4.8 s at 5,000 on the project's machine unloaded, issue 15; 0.7-1.0 s and
+             8-14 s of CPU with the whole call, loaded: bench/assignment_scale.py).
 ``sparse``   a cost graph over each vehicle's k nearest goals, solved exactly on that
              graph by ``scipy.sparse.csgraph.min_weight_full_bipartite_matching``
              (LAPJVsp); see :func:`_sparse` for how the graph is built and grown. It
              is the dense optimum whenever that optimum uses only edges of the graph
              (a vehicle to one of its k nearest goals, in the frame below) and may
-             otherwise cost more: measured on the mission layouts at 500-5,000
-             vehicles, grid 0 (the same assignment), circle at most a few 1e-5 of the
-             total (bench/assignment_scale.py has the numbers). Because CAPT's
-             separation holds pair by pair only at a pair's own optimum, the sparse
-             result is repaired until no two vehicles that come closer than
-             D / sqrt(2) (D: the smallest separation of the starts and of the ends)
-             could swap goals for less: with the squared cost it then keeps CAPT's
-             guarantee (starts and goals 2 sqrt(2) R apart -> no contact) even where
-             it is not optimal. Anything it cannot settle falls back to dense.
+             otherwise cost more. Measured on the mission layouts (random ground ->
+             grid or circle, grid -> circle), squared cost: onto a grid the dense
+             assignment itself from 250 to 2,000 vehicles (loss 4.6e-7 at 5,000),
+             onto a circle a loss of at most 2.8e-5 from 500 (1.3e-4 at 250, where
+             ``auto`` is dense); at 2,000 the whole call took 0.13-0.47 s of CPU
+             against dense's 0.7-1.0 s. A circle of 5,000 defeats it (the optimum
+             shifts vehicles some sqrt(N) places along the ring from their nearest
+             goals): it falls back to dense, after 2-4 s of CPU spent trying.
+             Because CAPT's separation holds pair by pair only at a pair's own
+             optimum, the sparse result is repaired until no two vehicles that come
+             closer than D / sqrt(2) (D: the smallest separation of the starts and of
+             the ends) could swap goals for less: with the squared cost it then keeps
+             CAPT's guarantee (starts and goals 2 sqrt(2) R apart -> no contact) even
+             where it is not optimal. Anything it cannot settle falls back to dense.
 
 M != N (eq. 3): with more goals than vehicles some goals stay empty; with more
 vehicles than goals some vehicles are unassigned (goal -1; the mission decides
