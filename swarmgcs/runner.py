@@ -27,6 +27,7 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import Executor, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any, TextIO
 
@@ -80,6 +81,15 @@ def assignment_pool() -> ProcessPoolExecutor:
     if _POOL is None:
         _POOL = ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn"))
     return _POOL
+
+
+def _drop_pool() -> None:
+    """Forget a worker that died (killed, out of memory): the next large assignment spawns
+    a new one."""
+    global _POOL
+    if _POOL is not None:
+        _POOL.shutdown(wait=False, cancel_futures=True)
+    _POOL = None
 
 
 @dataclass
@@ -248,7 +258,10 @@ class Runner:
         self.gcs.subscribe(self._on_link_event)
         if self.assign_executor is None and len(self.sysids) >= OFF_LOOP_MIN_VEHICLES:
             # start the worker (and its imports) now, while the swarm takes off
-            assignment_pool().submit(assignment.assign, np.zeros((1, 3)), np.zeros((1, 3)))
+            try:
+                assignment_pool().submit(assignment.assign, np.zeros((1, 3)), np.zeros((1, 3)))
+            except (BrokenProcessPool, RuntimeError):
+                _drop_pool()
 
     # ---- time and events -------------------------------------------------------------
     @property
@@ -934,6 +947,8 @@ class Runner:
         if solving.future.done():  # solved in the tick (a small swarm)
             members, goals_of, starts = self._assigned(solving)
             solving, assigned = None, True
+        else:  # no goal of this stage yet (the TUI, the log): the swarm holds
+            self.status.goals = None
         if self.status.paused:  # paused before this stage began: hold where they are now
             self._pause_hold = self.positions().copy()
         start = self.now()
@@ -1094,17 +1109,26 @@ class Runner:
         executor = self.assign_executor
         if executor is None and rows.size >= OFF_LOOP_MIN_VEHICLES:
             executor = assignment_pool()
-        if executor is None:
-            future: asyncio.Future[assignment.Assignment] = loop.create_future()
+        future: asyncio.Future[assignment.Assignment] | None = None
+        if executor is not None:
+            try:
+                future = loop.run_in_executor(executor, assignment.assign, *args)
+            except (BrokenProcessPool, RuntimeError) as exc:  # a dead or shut-down worker
+                self._worker_failed(exc)
+        if future is None:
+            future = loop.create_future()
             future.set_result(assignment.assign(*args))
-        else:
-            future = loop.run_in_executor(executor, assignment.assign, *args)
         return _Solving(future, rows, goals, p, spec.shape, time.perf_counter(), self.status.ticks)
 
     def _assigned(self, solving: _Solving):
         """The members, each one's goal and the starts of a solved assignment (its
         events said): (N,) bool, (N, 3) m ENU (NaN: no goal), (N, 3) m ENU."""
-        a = solving.future.result()
+        try:
+            a = solving.future.result()
+        except BrokenProcessPool as exc:  # the worker died while solving: solve it here
+            self._worker_failed(exc)
+            starts = solving.starts[solving.rows]
+            a = assignment.assign(starts, solving.goals, cost=self.mission.control.cost)
         n = len(self.sysids)
         goals_of = np.full((n, 3), np.nan)
         members = np.zeros(n, dtype=bool)
@@ -1139,6 +1163,17 @@ class Runner:
                 "repulsion must open them",
             )
         return members, goals_of, starts
+
+    def _worker_failed(self, exc: BaseException) -> None:
+        """The assignment worker is gone: say so, forget it (the next one is spawned anew)
+        and solve this assignment in the tick."""
+        if self.assign_executor is None:
+            _drop_pool()
+        self.emit(
+            "warning",
+            f"the assignment worker failed ({type(exc).__name__}: {exc}); "
+            "solving this assignment in the tick",
+        )
 
     def _goals_clear_of_lost(self, spec: formations.FormationSpec, m: int) -> np.ndarray:
         """``m`` goals of the formation, none inside a lost vehicle's keep-out: the

@@ -7,7 +7,8 @@ The bundled simulator in process, in virtual time (the fast lane), its four vehi
 the ground: the formation stage is called directly, without take-off (a grounded vehicle
 ignores setpoints, so what is checked is what the runner sends and records). The solve is
 the real one behind a gate the test opens after counting ticks, run by a thread pool
-given as ``Runner.assign_executor``; the last test uses the runner's own worker process.
+given as ``Runner.assign_executor``; one test uses the runner's own worker process, the
+last a worker that died.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ from __future__ import annotations
 import asyncio
 import io
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, Future, ThreadPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 
 import numpy as np
@@ -201,4 +203,29 @@ def test_the_runners_worker_process_solves_what_the_tick_would(tmp_path, monkeyp
     inline = assignment.assign(starts, formations.goals(spec, 4, safety_radius_m=runner.law.r_s))
     assert assign["goal_of_vehicle"] == inline.goal_of_vehicle.tolist()
     assert np.isfinite(goals).all()
+    assert "timed out after 2 s at RMS error" in res.note
+
+
+class DeadWorker(Executor):
+    """A worker process that died: every solve handed to it fails as a dead pool's does."""
+
+    def submit(self, fn, /, *args, **kwargs):
+        future: Future = Future()
+        future.set_exception(BrokenProcessPool("the worker was killed"))
+        return future
+
+
+def test_a_dead_worker_is_said_and_the_assignment_solved_in_the_tick(tmp_path):
+    async def watch(runner, sim, sent):
+        await asyncio.sleep(3600)
+
+    res, events, runner, _sent = run_virtual(
+        fly_stage(load(tmp_path, 2.0), watch, DeadWorker()), timeout=120
+    )
+    warnings = [f["text"] for k, f in events if k == "warning"]
+    assert any("assignment worker failed (BrokenProcessPool: the worker was killed)" in w
+               for w in warnings)  # fmt: skip
+    (assign,) = [f for k, f in events if k == "assign"]
+    assert "assigned 4 vehicles" in assign["text"]
+    assert np.isfinite(runner.status.goals).all()
     assert "timed out after 2 s at RMS error" in res.note
