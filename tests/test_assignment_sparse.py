@@ -176,10 +176,11 @@ def test_without_the_repair_the_thin_graphs_paths_cross(monkeypatch):
 
 
 def test_auto_is_dense_up_to_dense_max_and_sparse_above():
-    small = ground(assignment.DENSE_MAX, seed=7)
-    assert assign(small, shape("square", len(small))).method == "dense"
-    big = ground(assignment.DENSE_MAX + 1, seed=7)
-    assert assign(big, shape("square", len(big))).method == "sparse"
+    rng = np.random.default_rng(7)
+    for n, method in ((assignment.DENSE_MAX, "dense"), (assignment.DENSE_MAX + 1, "sparse")):
+        a = rng.uniform(-80, 80, size=(n, 3)) * [1, 1, 0] + [0, 0, 10]
+        assert assign(a, shape("square", n)).method == method
+    small = a[:10]
     with pytest.raises(assignment.AssignmentError, match="unknown assignment method"):
         assign(small, small, method="fast")
 
