@@ -18,19 +18,28 @@ is per vehicle). Truth.csv (the embedded SITL's own truth, 10 Hz, CSV) is listed
 part of the flight log a field laptop keeps: real vehicles have none.
 
 Results here (2 cores shared with other work, one run each, T = 0.1 s, the bundled SITL's
-default streams plus GLOBAL_POSITION_INT at 20 Hz; GB = 10^9 bytes):
+default streams plus GLOBAL_POSITION_INT at 20 Hz; per hour and per vehicle-second of
+flight, the record's mission time; GB = 10^9 bytes):
 
-- Before (flight.tlog, record.f32 uncompressed): 250 vehicles, a ring held 90 s, 182 s of
-  tlog: tlog 93.5 MB, record 18.5 MB, truth.csv 29.9 MB: 2.2 GB per hour without the truth
-  (2,460 B per vehicle-second: tlog 2,051, record 410), 2.8 GB with it; by message
-  type GLOBAL_POSITION_INT 38 %, our SET_POSITION_TARGET_GLOBAL_INT 23 %, LOCAL_POSITION_NED
-  and ATTITUDE 9 % each, our HEARTBEATs 5 %. At 2,000 vehicles: 17.7 GB per hour.
-  (``python3 bench/log_size.py /tmp/logm/flights/20261220-085357-log250``)
-- That log rewritten (``python3 bench/log_size.py --rewrite LOGDIR``): see
-  docs/operator.md ("The flight log") for the table: every frame compressed 3.0x
-  smaller; at 2 Hz per vehicle and type 6-7x.
-- After, flown: 1,000 vehicles, a 32 x 32 grid held 8 min (``python3 bench/log_size.py
-  fly --count 1000 --hold 480``, or /tmp/logm/m1000.toml): see docs/operator.md.
+- Before (flight.tlog, record.f32 uncompressed), ``python3 bench/log_size.py LOGDIR`` of
+  a 250-vehicle ring held 90 s (173 s of flight): tlog 93.5 MB, record 18.5 MB: 2.33 GB
+  per hour, 2,588 B per vehicle-second (tlog 2,161, record 427); truth.csv 0.62 GB per
+  hour more. By type GLOBAL_POSITION_INT 38 %, our SET_POSITION_TARGET_GLOBAL_INT 23 %,
+  LOCAL_POSITION_NED and ATTITUDE 9 % each, our HEARTBEATs 5 %. At 2,000: 18.6 GB/h.
+- That log rewritten, ``python3 bench/log_size.py --rewrite LOGDIR`` (tlog + record, B per
+  vehicle-second; GB/h at 250 / 1,000 / 2,000 = that times N):
+  every frame 881 + 52 = 933 (0.84 / 3.36 / 6.72); 10 Hz 721 (0.65 / 2.60 / 5.19);
+  5 Hz 583 (0.53 / 2.10 / 4.20); 2 Hz 368 (0.33 / 1.32 / 2.65); 1 Hz 264
+  (0.24 / 0.95 / 1.90); 0.5 Hz 182 (0.16 / 0.66 / 1.31). Writer thread CPU 0.09-0.16 ms
+  per vehicle-second.
+- Flown, ``python3 bench/log_size.py fly --count 250 --hold 120``: 162 s of flight, every
+  frame (fly's choice), 36 MB: 0.80 GB per hour, 889 B per vehicle-second (tlog 858,
+  record 30); fly estimated 0.98 GB per hour.
+- Flown, ``python3 bench/log_size.py fly --count 1000 --hold 540``: 636 s of mission (610 s
+  of record), telemetry at 2 Hz (fly's choice), 146 MB: 0.83-0.86 GB per hour, 239 B per
+  vehicle-second (tlog 221, record 18); fly estimated 1.54 GB per hour. That ground
+  station missed 3,472 ticks and lost about half the 1 Hz status in the sockets; truth.csv
+  took 450 MB more.
 """
 
 from __future__ import annotations
@@ -180,9 +189,10 @@ def rewrite(d: Path, rates: list[float | None]) -> None:
     ids = header["vehicle_ids"]
     n = len(ids)
     data = tlog_bytes(d)
-    dur = span_s(data)
-    records = [struct.pack(">Q", s) + bytes(f) for s, f in frames(data)]
     rec = read_record(d)
+    t = rec.scalars["t"]
+    dur = float(t[-1] - t[0]) if t.size > 1 else span_s(data)  # s of flight
+    records = [struct.pack(">Q", s) + bytes(f) for s, f in frames(data)]
     rows = np.concatenate(
         [np.column_stack([rec.scalars[k] for k in header["scalars"]])]
         + [
