@@ -289,3 +289,28 @@ def test_the_log_of_a_ground_station_killed_mid_flight_reads_back_to_near_the_ki
 
 def _port() -> int:
     return free_udp_block(6, 28600)
+
+
+@pytest.mark.parametrize(
+    ("log", "problem"),
+    [
+        ("telemetry_rate = -1.0", "key 'log.telemetry_rate': must be at least 0.0"),
+        ("record_rate = 0", "key 'log.record_rate': must be greater than 0"),
+        ("compress = 1", "key 'log.compress': must be true or false"),
+        ("max_gb = 2", "key 'log.max_gb': unknown key"),
+    ],
+)
+def test_a_wrong_log_key_is_refused_by_file_line_and_key(tmp_path, log, problem):
+    path = write(tmp_path, f"[log]\n{log}")
+    with pytest.raises(mission_mod.MissionError) as err:
+        mission_mod.load(path)
+    assert problem in str(err.value) and f"{path}:" in str(err.value)
+
+
+def test_the_log_keys_are_read(tmp_path):
+    log = "[log]\ntelemetry_rate = 0\nrecord_rate = 5\ncompress = false"
+    m = mission_mod.load(write(tmp_path, log))
+    assert (m.log.telemetry_rate, m.log.record_rate, m.log.compress) == (0.0, 5.0, False)
+    est = fly.log_plan(m, 2000, RATES)
+    assert est.telemetry_rate is None  # 0: every frame, whatever the budget
+    assert est.record_bytes_s == pytest.approx(5 * 4 * (5 + 15 * 2000))  # uncompressed, 5 Hz
