@@ -126,8 +126,6 @@ CONTROL = frozenset(
 """Message types every frame of which the tlog keeps, whatever the telemetry rate (and
 every MISSION_*, FENCE_* and RALLY_* message)."""
 
-_GCS_HEARTBEAT = "HEARTBEAT"
-
 
 @dataclass(frozen=True)
 class _MsgInfo:
@@ -163,7 +161,7 @@ def _info(msgid: int) -> _MsgInfo:
 
 class Thinner:
     """Which tlog frames to keep: all of :data:`CONTROL`, the rest at most ``rate_hz`` (of
-    the stamps' time) per vehicle and message type.
+    the times :meth:`keep` is given: the flight clock's) per vehicle and message type.
 
     A vehicle's frames are keyed by (system id, component, message); what the ground
     station (``gcs_system_id``) sends by (target_system, message), and its untargeted
