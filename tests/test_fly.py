@@ -63,7 +63,8 @@ def test_the_flight_log_is_complete(paper_flight):
     _, flight = paper_flight
     rec = read_record(flight)
     t = rec.scalars["t"]
-    assert t.size > 300 and (t[1:] >= t[:-1]).all()
+    ticks = json.loads((flight / "summary.json").read_text())["ticks"]  # missed ones skipped
+    assert t.size == ticks > 250 and (t[1:] >= t[:-1]).all()  # a row for every tick
     # the record holds the formation: the last square tick is within the tolerance
     square = rec.scalars["stage"] == 1
     assert rec.scalars["rms_error_m"][square][-1] < 0.5
