@@ -150,3 +150,42 @@ def test_a_gps_that_loses_its_fix_is_not_believed_and_the_vehicle_lands_by_itsel
     last = rows[rows[:, 0] == rows[:, 0].max()]
     assert (last[:, 7] < 0.2).all(), last
     assert out.returncode == 0 and summary["result"] == "ok", said[-3000:]  # all down, safe
+
+
+@pytest.mark.slow  # a flight on the embedded SITL at x4
+@pytest.mark.timeout(240)
+def test_a_gps_fix_lost_for_4_s_in_the_square_is_held_then_rejoins(tmp_path):
+    """Issue 12's "one vehicle loses its GPS fix in formation: it is held, the others hold
+    the formation, it rejoins when the fix returns". Vehicle 2's fix goes for 4 s: the
+    ground station stops believing it at once and keeps clear of it, its EKF failsafe
+    switches it to LAND a second later (as ArduCopter), and once its reports have been
+    consistent for gps_rejoin_s (3 s) after the fix came back it is put back in GUIDED
+    and re-assigned: the square completes with all four, nobody truly within 3 m."""
+    faults = '[[sitl.fault]]\nkind = "gps_loss"\nvehicles = [2]\nat = 9.0\nduration = 4.0\n'
+    path = write(tmp_path, "gps-back", faults)
+    path.write_text(path.read_text().replace("hold = 6.0", "hold = 20.0"))
+    out = fly(path, tmp_path / "f")
+    said = out.stdout + out.stderr
+    (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert out.returncode == 0 and summary["result"] == "ok", said[-3000:]
+    assert "not believed, held (BRAKE): vehicle 2" in said, said[-4000:]
+    assert "EKF Failsafe" in said  # its own failsafe acted meanwhile
+    assert "2: position believed again, rejoining" in said, said[-4000:]
+    events = [json.loads(line) for line in (flight / "events.jsonl").read_text().splitlines()]
+    held = next(e for e in events if e["kind"] == "degraded")
+    back = next(e for e in events if e["kind"] == "rejoin")
+    assert 4.0 + 3.0 - 1.0 <= back["mission_t"] - held["mission_t"] <= 4.0 + 3.0 + 3.0
+    square = {s["name"]: s for s in summary["stages"]}["square"]
+    assert square["completed"] and square["final_rms_m"] < 0.5
+    assert summary["landed"] == 4 and not summary["dropped"]
+    assert true_min_separation(flight / "truth.csv").min_m >= 3.0
+    # the truth: vehicle 2 was back up at the square's 10 m a second before the land stage
+    # (mission time is the simulator's less its start; the fault struck at 9.0 s simulated
+    # and was seen within a report, so the offset is 9.0 - held["mission_t"] to 0.2 s)
+    land = next(e for e in events if e["kind"] == "stage" and e["name"] == "land")
+    rows = np.loadtxt(flight / "truth.csv", delimiter=",", skiprows=1)
+    two = rows[rows[:, 1] == 2]
+    at = land["mission_t"] - 1.0 + (9.0 - held["mission_t"])
+    up = two[np.argmin(np.abs(two[:, 0] - at)), 7]
+    assert abs(up - 10.0) < 1.0, up
