@@ -305,20 +305,30 @@ class Gcs:
         )
 
     def _ack(self, send: Callable[[], None], cmd: int, timeout: float) -> int:
+        def answer(msg) -> bool:
+            return (
+                msg is not None
+                and msg.get_type() == "COMMAND_ACK"
+                and msg.get_srcSystem() == self.target
+                and msg.command == cmd
+            )
+
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             send()
             resend = time.monotonic() + 1.0
-            while time.monotonic() < min(resend, end):
+            while True:  # at least one read after every send, however late the clock says
                 msg = self.recv()
-                if (
-                    msg is not None
-                    and msg.get_type() == "COMMAND_ACK"
-                    and msg.get_srcSystem() == self.target
-                    and msg.command == cmd
-                ):
+                if answer(msg):
                     return msg.result
-        raise AssertionError(f"no COMMAND_ACK for {cmd}")
+                if time.monotonic() >= min(resend, end):
+                    break
+        # What already arrived is read before giving up (a process starved past the
+        # deadline must not miss an answer waiting in its socket).
+        while (msg := self.m.recv_match(blocking=False)) is not None:
+            if answer(msg):
+                return msg.result
+        raise AssertionError(f"no COMMAND_ACK for {cmd} within {timeout} s")
 
     def get_param(self, name: str) -> float:
         """PARAM_REQUEST_READ by name -> the value of the PARAM_VALUE answering it (that name)."""

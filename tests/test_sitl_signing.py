@@ -547,8 +547,10 @@ def test_strangers_are_ignored_and_the_key_holder_obeyed(sitl_factory, tmp_path)
         assert not hb.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED
         assert hb.custom_mode == before_hb.custom_mode
         assert metres(before, after) < 0.3 and abs(after.relative_alt - before.relative_alt) < 300
-        # The key holder is obeyed, and every frame the vehicle sends verifies.
-        assert gcs.set_mode(GUIDED) == M.MAV_RESULT_ACCEPTED
+        # The key holder is obeyed, and every frame the vehicle sends verifies. (Longer
+        # than the usual 3 s: on a loaded machine the simulator may still be working
+        # through the 2,000 refused frames; CI once saw no answer within 3 s.)
+        assert gcs.set_mode(GUIDED, timeout=10.0) == M.MAV_RESULT_ACCEPTED
         arm = gcs.m.mav.command_long_encode(1, 1, ARM, 0, 1, 0, 0, 0, 0, 0, 0)
         captured = arm.pack(gcs.m.mav)  # signed, kept for a replay
         gcs.m.write(captured)
