@@ -17,6 +17,7 @@ Unknown keys and wrong types are refused with the file, the line and the key.
 
 from __future__ import annotations
 
+import enum
 import functools
 import json
 import math
@@ -27,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from swarmgcs import formations
+from swarmgcs import safety as rules
 from swarmgcs.config import ConfigError, Document, build
 from swarmgcs.control import LawError, LawParams
 from swarmgcs.link.signatures import SIGNATURE_BYTES
@@ -352,20 +354,22 @@ class Safety:
     abort_separation: float = field(default=1.0, metadata={"min": 0.0})
     """m: two vehicles closer than this abort the mission (hold, then land)."""
     geofence_radius: float = field(default=300.0, metadata={"positive": True})
-    """m: horizontal distance from the origin no goal may exceed."""
+    """m: horizontal distance from the origin no goal may exceed (less the fence's margin,
+    ``safety.FENCE_MARGIN_M``); in flight every setpoint is held inside it too."""
     geofence_max_altitude: float = field(default=120.0, metadata={"positive": True})
-    """m above the origin no goal may exceed."""
-    on_lost: str = field(default="continue", metadata={"choices": ("continue", "land", "rtl")})
+    """m above the origin no goal or take-off may exceed (less the fence's margin); in flight
+    every setpoint is held under it too."""
+    on_lost: str = field(default="continue", metadata={"choices": rules.choices(rules.OnLost)})
     """A vehicle lost in flight: ``continue`` re-assigns the others and flies on (the lost
     vehicle's own failsafe acts), ``land`` or ``rtl`` ends the mission for all."""
-    on_regained: str = field(default="land", metadata={"choices": ("land", "rejoin")})
+    on_regained: str = field(default="land", metadata={"choices": rules.choices(rules.OnRegained)})
     """A lost vehicle heard again while still in the air: ``land`` it where it is (its own
     failsafe has usually switched it to LAND already; it stays out of the formation) or
     ``rejoin`` (put back in the guided mode and re-assigned, in a formation stage; in any
     other stage it is landed). Heard again on the ground, it is marked landed."""
-    on_timeout: str = field(default="land", metadata={"choices": ("land", "rtl", "continue")})
+    on_timeout: str = field(default="land", metadata={"choices": rules.choices(rules.OnTimeout)})
     """A stage that does not complete in its timeout: land all, RTL all, or go on."""
-    end: str = field(default="land", metadata={"choices": ("land", "rtl")})
+    end: str = field(default="land", metadata={"choices": rules.choices(rules.End)})
     """How an aborted or interrupted mission brings the vehicles down."""
     gps_max_speed: float = field(default=20.0, metadata={"positive": True})
     """m/s: a reported position further than this speed (plus ``gps_error_m``) from the last
@@ -385,12 +389,41 @@ class Safety:
     battery_land_pct: float = field(default=15.0, metadata={"min": 0.0, "max": 100.0})
     """%: a vehicle in the mission whose reported battery (SYS_STATUS) falls below this is
     taken out and landed (or RTL, ``battery_action``) while the others fly on (0: never)."""
-    battery_action: str = field(default="land", metadata={"choices": ("land", "rtl")})
+    battery_action: str = field(
+        default="land", metadata={"choices": rules.choices(rules.BatteryAction)}
+    )
     """What a vehicle under ``battery_land_pct`` does: land where it is, or RTL."""
-    gcs_failsafe: str = field(default="land", metadata={"choices": ("land", "rtl", "keep")})
+    gcs_failsafe: str = field(
+        default="land", metadata={"choices": rules.choices(rules.GcsFailsafe)}
+    )
     """What a vehicle does if the ground station falls silent in flight: before arming,
     each family's GCS failsafe is set (ArduPilot FS_GCS_ENABLE 5 or 1, PX4 NAV_DLL_ACT 3
     or 2); ``keep`` leaves the vehicle's own setting."""
+
+    def __post_init__(self) -> None:
+        """The policies, read as strings (the loader checks them against ``choices``),
+        become their enums here, the one place: ``swarmgcs.safety``'s ``OnLost``,
+        ``OnRegained``, ``OnTimeout``, ``End``, ``BatteryAction``, ``GcsFailsafe``
+        (string enums: ``policy == "land"`` still holds). A value that is none of them
+        raises ValueError."""
+        for name, policy in _POLICIES.items():
+            object.__setattr__(self, name, policy(getattr(self, name)))
+
+    @property
+    def fence(self) -> rules.Fence:
+        """The geofence of ``geofence_radius`` and ``geofence_max_altitude``."""
+        return rules.Fence(self.geofence_radius, self.geofence_max_altitude)
+
+
+_POLICIES: dict[str, type[enum.StrEnum]] = {
+    "on_lost": rules.OnLost,
+    "on_regained": rules.OnRegained,
+    "on_timeout": rules.OnTimeout,
+    "end": rules.End,
+    "battery_action": rules.BatteryAction,
+    "gcs_failsafe": rules.GcsFailsafe,
+}
+"""``Safety``'s policy fields and their enums."""
 
 
 @dataclass(frozen=True)
@@ -598,7 +631,8 @@ def _renamed(stage: Any, name: str) -> Any:
 def check_feasible(mission: Mission, n_vehicles: int) -> list[str]:
     """Refuse a mission that cannot work, before anything arms; return warnings.
 
-    Raises MissionError naming the stage and key for: goals outside the geofence,
+    Raises MissionError naming the stage and key for: goals outside the geofence (less
+    its margin, ``safety.FENCE_MARGIN_M``: in flight setpoints are held inside that),
     goals closer than r_s (twice each vehicle's safety radius), a take-off above
     the fence, more goals than vehicles in a custom formation, and law settings that
     the stability check rejects.
@@ -607,15 +641,15 @@ def check_feasible(mission: Mission, n_vehicles: int) -> list[str]:
 
     law = mission.law
     warnings: list[str] = []
-    fence = mission.safety
+    fence = mission.safety.fence
     doc = Document(mission.path, error=MissionError)
     for i, stage in enumerate(mission.stages):
         where = f"stage[{i}]"
-        if isinstance(stage, TakeoffStage) and stage.altitude > fence.geofence_max_altitude:
+        if isinstance(stage, TakeoffStage) and stage.altitude > fence.inner_altitude_m:
             raise doc.error(
                 f"{where}.altitude",
                 f"take-off altitude {stage.altitude:g} m is above the geofence's "
-                f"{fence.geofence_max_altitude:g} m",
+                f"{fence.max_altitude_m:g} m less its {fence.margin_m:g} m margin",
             )
         if not isinstance(stage, FormationStage):
             continue
@@ -632,12 +666,12 @@ def check_feasible(mission: Mission, n_vehicles: int) -> list[str]:
             )
         radius = np.hypot(goals[:, 0], goals[:, 1]).max()
         top = goals[:, 2].max()
-        if radius > fence.geofence_radius or top > fence.geofence_max_altitude:
+        if radius > fence.inner_radius_m or top > fence.inner_altitude_m:
             raise doc.error(
                 f"{where}.centre",
                 f"formation '{stage.name}' puts a goal {radius:.0f} m from the origin and "
-                f"{top:.0f} m up, outside the geofence ({fence.geofence_radius:g} m, "
-                f"{fence.geofence_max_altitude:g} m)",
+                f"{top:.0f} m up, outside the geofence ({fence.describe()}: setpoints are "
+                "held inside it)",
             )
     verdict = stability.check(law, n_vehicles)
     if not verdict.ok:

@@ -33,7 +33,7 @@ from typing import Any, TextIO
 
 import numpy as np
 
-from swarmgcs import assignment, control, formations, obstacles
+from swarmgcs import assignment, control, formations, obstacles, safety
 from swarmgcs.clock import Pacer, RealTimeMeter, SimulatorClock
 from swarmgcs.flightlog import FlightLog
 from swarmgcs.ids import compact_ids, grouped_lines
@@ -52,7 +52,7 @@ PREDICT_MAX_S = 1.0
 COMPLETED_WITH_LOSSES = "completed with losses"
 """The result of a mission whose every stage completed and whose every vehicle still heard
 landed, but some were lost on the way (``summary["lost"]`` says when and where)."""
-AIRBORNE_Z_M = 1.0
+AIRBORNE_Z_M = safety.AIRBORNE_Z_M
 """m above the origin: a vehicle higher is in the air (separation, keep-outs)."""
 HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
@@ -233,6 +233,13 @@ class Runner:
         self._tasks: set[asyncio.Task[Any]] = set()
         """Background commands (BRAKE or GUIDED for degraded vehicles)."""
         s = self.mission.safety
+        self.rules = safety.Rules.of(s)
+        """The ``[safety]`` rules (swarmgcs/safety.py): asked once per tick what to do; the
+        runner acts on the answer."""
+        self.fence_clamps: dict[int, int] = {}
+        """Vehicle id -> setpoints sent to it that the geofence moved (summary)."""
+        self._fence_told: set[int] = set()
+        """Vehicles whose clamped setpoints the operator was told of in this stage."""
         self.gcs.table.gate = PositionGate(
             max_speed=s.gps_max_speed, error_m=s.gps_error_m, rejoin_s=s.gps_rejoin_s
         )
@@ -401,7 +408,14 @@ class Runner:
         t = self.gcs.table
         r = self.rows[k]
         alt = float(t.alt_rel[r])
-        if not (bool(t.armed[r]) and alt > AIRBORNE_Z_M):
+        stage = (
+            self.mission.stages[self.status.stage_index] if self.status.stage_index >= 0 else None
+        )
+        what = self.rules.regained(
+            airborne=bool(t.armed[r]) and alt > AIRBORNE_Z_M,
+            formation_stage=isinstance(stage, FormationStage),
+        )
+        if what is safety.Regained.MARK_LANDED:
             entry["outcome"] = "landed"
             self._settle(sysid, out=True)
             self.emit(
@@ -411,10 +425,7 @@ class Runner:
                 outcome=entry["outcome"],
             )
             return
-        stage = (
-            self.mission.stages[self.status.stage_index] if self.status.stage_index >= 0 else None
-        )
-        if self.mission.safety.on_regained == "rejoin" and isinstance(stage, FormationStage):
+        if what is safety.Regained.REJOIN:
             entry["outcome"] = "rejoining"
             self.emit(
                 "regained",
@@ -458,10 +469,57 @@ class Runner:
         return res
 
     def hold_all(self, mask: np.ndarray | None = None) -> None:
+        """Hold the vehicles in the mission (or ``mask``) where they are; one outside the
+        geofence is held at the nearest point inside it instead (``_fenced``)."""
         ids = np.asarray(self.sysids)
         keep = self.in_mission() if mask is None else mask
-        if keep.any():
-            self.gcs.hold_position(ids[keep].tolist())
+        if not keep.any():
+            return
+        p = self.positions()
+        fenced = self.rules.clamp(p[keep], np.zeros((int(keep.sum()), 3)))
+        inside = keep.copy()
+        if fenced.clamped.any():
+            rows = np.flatnonzero(keep)[fenced.clamped]
+            inside[rows] = False
+            self._fence_events(ids[rows])
+            self.gcs.send_setpoints_enu(
+                ids[rows], fenced.position[fenced.clamped], fenced.velocity[fenced.clamped]
+            )
+        if inside.any():
+            self.gcs.hold_position(ids[inside].tolist())
+
+    def _fenced(
+        self, ids: np.ndarray, send: np.ndarray, p_d: np.ndarray, v_d: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The rows ``send`` of the setpoints (p_d, v_d) held inside the geofence
+        (``[safety] geofence_*``, swarmgcs/safety.py's ``fence_setpoints``): returns new
+        arrays (the other rows as given); the vehicles moved are counted and told."""
+        if not send.any():
+            return p_d, v_d
+        fenced = self.rules.clamp(p_d[send], v_d[send])
+        if not fenced.clamped.any():
+            return p_d, v_d
+        p_d, v_d = p_d.copy(), v_d.copy()
+        p_d[send], v_d[send] = fenced.position, fenced.velocity
+        self._fence_events(ids[np.flatnonzero(send)[fenced.clamped]])
+        return p_d, v_d
+
+    def _fence_events(self, moved: np.ndarray) -> None:
+        """Count the vehicles whose setpoint the fence moved; tell the operator of each
+        once a stage (a ``fence`` event naming them)."""
+        for sysid in moved.tolist():
+            self.fence_clamps[sysid] = self.fence_clamps.get(sysid, 0) + 1
+        new = sorted(set(moved.tolist()) - self._fence_told)
+        if not new:
+            return
+        self._fence_told.update(new)
+        noun = "vehicle" if len(new) == 1 else "vehicles"
+        self.emit(
+            "fence",
+            f"{noun} {compact_ids(new)}: setpoints held inside the geofence "
+            f"({self.rules.fence.describe()})",
+            sysids=new,
+        )
 
     # ---- the mission -----------------------------------------------------------------
     async def run(self) -> dict[str, Any]:
@@ -471,6 +529,7 @@ class Runner:
             for index, stage in enumerate(self.mission.stages):
                 self.status.stage_index = index
                 self.status.stage = stage.name
+                self._fence_told.clear()
                 self.emit(
                     "stage",
                     f"stage {index + 1}/{len(self.mission.stages)}: {stage.name}",
@@ -490,10 +549,15 @@ class Runner:
                     f"{stage.name}: {'done' if res.completed else res.note}",
                     result=res.as_dict(),
                 )
-                if not res.completed and not res.skipped and not isinstance(stage, LandStage):
-                    policy = self.mission.safety.on_timeout
-                    if policy != "continue":
-                        raise MissionAbort(f"stage '{stage.name}' {res.note}", policy)
+                abort = self.rules.timeout(
+                    stage.name,
+                    res.note,
+                    completed=res.completed,
+                    skipped=res.skipped,
+                    landing=isinstance(stage, LandStage),
+                )
+                if abort is not None:
+                    raise MissionAbort(abort.reason, abort.how)
         except MissionAbort as abort:
             result = abort.reason
             self._record_aborted_stage(abort.reason)
@@ -508,17 +572,16 @@ class Runner:
             result = str(exc)
             self._record_aborted_stage(result)
             self.emit("abort", f"mission ends early: {exc}; land all", reason=str(exc))
-            await self._bring_down(self.mission.safety.end)
+            await self._bring_down(self.rules.end)
         except Exception as exc:  # a bug must still bring the swarm down, and say so
             result = f"internal error: {type(exc).__name__}: {exc}"
             self._record_aborted_stage(result)
             self.emit(
                 "abort",
-                f"mission ends early on an internal error ({result}); "
-                f"{self.mission.safety.end} all",
+                f"mission ends early on an internal error ({result}); {self.rules.end} all",
                 reason=result,
             )
-            await self._bring_down(self.mission.safety.end)
+            await self._bring_down(self.rules.end)
         for task in list(self._tasks):  # nothing of the mission outlives it
             task.cancel()
         self._note_lost(act=False)  # lost since the last progress line
@@ -552,6 +615,7 @@ class Runner:
             "lost": {str(s): entry for s, entry in sorted(self.lost_log.items())},
             "autopilots": self._autopilot_counts(),
             "failsafe_params": {str(s): p for s, p in sorted(self.failsafe_params.items())},
+            "fence_clamps": {str(s): n for s, n in sorted(self.fence_clamps.items())},
         }
 
     def _autopilot_counts(self) -> dict[str, int]:
@@ -583,7 +647,7 @@ class Runner:
             req = self._requests.get_nowait()
             c = req.command
             if c is Command.INTERRUPT:
-                raise MissionAbort("interrupted by the operator", self.mission.safety.end)
+                raise MissionAbort("interrupted by the operator", self.rules.end)
             if c is Command.LAND_ALL:
                 raise MissionAbort("operator: land all", "land")
             if c is Command.RTL_ALL:
@@ -805,13 +869,8 @@ class Runner:
         reasons = res.reasons()
         left = len(self.sysids) - len(self.landed_ids) - len(res.failed)
         need = self.mission.swarm.min_vehicles or len(self.sysids)
-        policy = self.mission.safety.on_lost
-        if left < need or policy != "continue":
-            why = (
-                f"[safety] on_lost = {policy!r}"
-                if policy != "continue"
-                else f"{left} would be left, [swarm] min_vehicles is {need}"
-            )
+        why = self.rules.fly_on_without(left, need)
+        if why is not None:
             self.emit(
                 "vehicles_failed",
                 f"{what} failed: {grouped_lines(reasons)}; {why}: the mission ends",
@@ -984,8 +1043,9 @@ class Runner:
                     left = members & ~active & ~self.degraded_mask()
                     taken = np.isin(ids, list(self.landed_ids))
                     gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
-                    if gone and self.mission.safety.on_lost != "continue":
-                        raise MissionAbort(f"vehicles {gone} lost", self.mission.safety.on_lost)
+                    abort = self.rules.lost(gone)
+                    if abort is not None:
+                        raise MissionAbort(abort.reason, abort.how)
                     out = ids[left & taken].tolist()
                     joined = ids[active & ~members].tolist()
                     what = "; ".join(
@@ -1019,6 +1079,7 @@ class Runner:
                     u = control.formation_velocity(q, v, goals_of, law, members=members, push=push)
                     p_d, v_d = control.setpoints(q, u, law.T)
                 send = members & np.isfinite(p_d).all(axis=1)
+                p_d, v_d = self._fenced(ids, send, p_d, v_d)
                 if send.any():
                     self.gcs.send_setpoints_enu(ids[send], p_d[send], v_d[send])
                 rms = control.rms_formation_error(p, goals_of, members)
@@ -1102,7 +1163,7 @@ class Runner:
         p = self.positions()
         rows = np.flatnonzero(active)
         if rows.size == 0:
-            raise MissionAbort("no vehicle left to fly", self.mission.safety.end)
+            raise MissionAbort("no vehicle left to fly", self.rules.end)
         goals = self._goals_clear_of_lost(spec, int(rows.size))
         args = (p[rows], goals, self.mission.control.cost)
         loop = asyncio.get_running_loop()
@@ -1248,13 +1309,12 @@ class Runner:
         """Metrics and one log row; two airborne vehicles closer than the abort separation
         end the mission (except while it is already coming down)."""
         # degraded vehicles are held where they were last believed: still obstacles
-        live = (self.in_mission() | self.degraded_mask()) & np.isfinite(p).all(axis=1)
-        airborne = live & (p[:, 2] > AIRBORNE_Z_M)
-        sep = control.min_separation(p[airborne]) if airborne.sum() >= 2 else math.inf
+        sep = safety.airborne_separation(p, self.in_mission() | self.degraded_mask())
         if math.isfinite(sep):
             self.min_separation_m = min(self.min_separation_m, sep)
-            if sep < self.mission.safety.abort_separation and not descending:
-                raise MissionAbort(f"two vehicles {sep:.2f} m apart", self.mission.safety.end)
+        abort = self.rules.separation(sep, descending=descending)
+        if abort is not None:
+            raise MissionAbort(abort.reason, abort.how)
         s = self.status
         s.ticks += 1
         s.elapsed_s = self.now()
@@ -1342,20 +1402,15 @@ class Runner:
         """Once a second: vehicles in the mission whose reported battery is under
         ``[safety] battery_land_pct`` leave it and land (or RTL) while the others fly on,
         re-assigned; each is told once and named in the summary's ``dropped``."""
-        s = self.mission.safety
-        if s.battery_land_pct <= 0:
+        if self.rules.battery_land_pct <= 0:
             return
         pct = np.asarray(self.gcs.table.battery_remaining[self.rows], dtype=float)
-        with np.errstate(invalid="ignore"):
-            low = self.in_mission() & (pct < s.battery_land_pct)
-        ids = [self.sysids[k] for k in np.flatnonzero(low).tolist()]
-        if not ids:
+        low = self.rules.battery(pct, self.in_mission())
+        if low is None:
             return
-        how = Command.LAND if s.battery_action == "land" else Command.RTL
-        why = {
-            sysid: f"battery {pct[k]:.0f} % (under {s.battery_land_pct:g} %): {s.battery_action}"
-            for sysid, k in zip(ids, np.flatnonzero(low).tolist(), strict=True)
-        }
+        ids = [self.sysids[k] for k in low.rows]
+        how = Command.LAND if low.how is safety.BatteryAction.LAND else Command.RTL
+        why = dict(zip(ids, low.why, strict=True))
         self.dropped.update(why)
         self.landed_ids.update(ids)  # out of the law at once; the command follows
         self.emit(
