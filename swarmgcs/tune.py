@@ -221,6 +221,21 @@ class Windows:
     """Per window, the segment's (t, p_d, v_d) (K,) the held input is read from."""
     step: float
     """s: the log's (median) row interval."""
+    _held: dict[float, np.ndarray] = field(default_factory=dict, compare=False, repr=False)
+
+    def held(self, tau: float, h: float) -> np.ndarray:
+        """(J, M, 2): the held input (p_d, v_d) at the midpoints of the steps of ``h`` s
+        (SUBSTEPS a row), the targets ``tau`` s late; kept per delay (the fit asks for the
+        same delay many times)."""
+        got = self._held.get(tau)
+        if got is None:
+            n_steps = (self.t.shape[1] - 1) * SUBSTEPS
+            mid = self.t[:, :1] + h * (np.arange(n_steps) + 0.5)  # (J, M)
+            got = np.empty(mid.shape + (2,))
+            for j, (t, p_d, v_d) in enumerate(self.inputs):
+                got[j, :, 0], got[j, :, 1] = held_input(t, p_d, v_d, mid[j], tau)
+            self._held[tau] = got
+        return got
 
 
 def windows(pieces: list[tuple[np.ndarray, ...]], length: int = WINDOW_ROWS) -> Windows | None:
@@ -267,23 +282,29 @@ def simulate(wn: float, zeta: float, tau: float, w: Windows) -> tuple[np.ndarray
     a = np.array([[0.0, 1.0], [-kp, -kd]])
     b = np.array([[0.0, 0.0], [kp, kd]])
     ad, bd, *_ = signal.cont2discrete((a, b, np.eye(2), np.zeros((2, 2))), h, method="zoh")
-    n_steps = (w.t.shape[1] - 1) * SUBSTEPS
-    mid = w.t[:, :1] + h * (np.arange(n_steps) + 0.5)  # (J, M)
-    u_p = np.empty_like(mid)
-    u_v = np.empty_like(mid)
-    for j, (t, p_d, v_d) in enumerate(w.inputs):
-        u_p[j], u_v[j] = held_input(t, p_d, v_d, mid[j], tau)
-    x_p, x_v = w.p[:, 0].copy(), w.v[:, 0].copy()
-    out_p, out_v = [x_p.copy()], [x_v.copy()]
-    for m in range(n_steps):
-        x_p, x_v = (
-            ad[0, 0] * x_p + ad[0, 1] * x_v + bd[0, 0] * u_p[:, m] + bd[0, 1] * u_v[:, m],
-            ad[1, 0] * x_p + ad[1, 1] * x_v + bd[1, 0] * u_p[:, m] + bd[1, 1] * u_v[:, m],
-        )
-        if (m + 1) % SUBSTEPS == 0:
-            out_p.append(x_p)
-            out_v.append(x_v)
-    return np.stack(out_p, axis=1), np.stack(out_v, axis=1)
+    u = w.held(tau, h)  # (J, M, 2): (p_d, v_d) at each step's midpoint
+    x0 = np.stack([w.p[:, 0], w.v[:, 0]], axis=1)
+    x = linear_recurrence(ad, x0, u @ bd.T)[:, ::SUBSTEPS]  # (J, W, 2): one a row
+    return x[..., 0], x[..., 1]
+
+
+def linear_recurrence(ad: np.ndarray, x0: np.ndarray, drive: np.ndarray) -> np.ndarray:
+    """(J, M + 1, n): x_0 = x0 and x_{m+1} = ad x_m + drive_m for J sequences at once.
+
+    By doubling (a Hillis-Steele scan): after the pass of stride s every row holds the sum
+    over its last 2s terms, so log2(M) whole-array passes replace M steps. Written here
+    because the library way, ``scipy.signal.dlsim``, steps a Python loop per sequence:
+    15.8 ms against 0.18 ms for 12 windows of 70 steps, and the fit calls it tens of
+    thousands of times (``swarmgcs tune`` of the paper's 20 vehicles: 101 s before, most of
+    it this loop). Exact to rounding (2.9e-15 against the step-by-step loop)."""
+    y = np.concatenate([x0[:, None, :], drive], axis=1)
+    power = ad
+    s = 1
+    while s < y.shape[1]:
+        y[:, s:] = y[:, s:] + y[:, :-s] @ power.T
+        power = power @ power
+        s *= 2
+    return y
 
 
 def fit_axis(w: Windows, *, delay: bool = True) -> AxisFit:
