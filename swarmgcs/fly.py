@@ -15,6 +15,7 @@ import asyncio
 import datetime as dt
 import functools
 import math
+import re
 import shutil
 import signal
 import subprocess
@@ -38,6 +39,12 @@ from swarmgcs.runner import COMPLETED_WITH_LOSSES, Command, Request, Runner
 
 PROG = "swarmgcs fly"
 SITL_START_TIMEOUT_S = 60.0
+READY_LINE = re.compile(r"^sitl: ready\b")
+"""The simulator's ready line (``sitl: ready on ..., Ctrl-C to stop``); matched whole, as
+"ready" alone is in its "Address already in use"."""
+PORT_TAKEN = "cannot listen on"
+"""In the simulator's error when a port it was given is taken."""
+START_ATTEMPTS = 5
 SYSIDS_PER_NETWORK = 250
 """Vehicles of the embedded SITL on one network (the simulator wraps system ids past 250)."""
 READY_TIMEOUT_S = 30.0
@@ -198,9 +205,30 @@ class EmbeddedSitl:
 
     def start(self, log_path: Path) -> None:
         """Start it with its output going straight to ``log_path`` (no pipe that could
-        break if this process dies), and wait for its ready line."""
+        break if this process dies), and wait for its ready line.
+
+        The ports were found free when this object was made, but another program may take
+        them before the simulator binds them (two flights started together do): then the
+        next free block is tried, up to START_ATTEMPTS times, and ``base_port`` is where it
+        finally listens."""
         if self.faults is not None:
             self.faults.write_text("".join(f.toml() for f in self.mission_faults))
+        for attempt in range(1, START_ATTEMPTS + 1):
+            if self._start_once(log_path):
+                return
+            taken = any(PORT_TAKEN in line for line in self.lines)
+            if not taken or attempt == START_ATTEMPTS:
+                break
+            self.base_port = _free_udp_block(self.base_port + 1, self.count)
+            self.argv[self.argv.index("--base-port") + 1] = str(self.base_port)
+            print(f"{PROG}: ports taken meanwhile; the embedded SITL tries "
+                  f"127.0.0.1:{self.base_port}-{self.base_port + self.count - 1}")  # fmt: skip
+        tail = "; ".join(self.lines[-3:]) or "no output"
+        raise FlyError(f"the embedded SITL did not start: {tail}")
+
+    def _start_once(self, log_path: Path) -> bool:
+        """One start: True once its ready line is out; False (and stopped) if it ended or
+        did not get ready in SITL_START_TIMEOUT_S."""
         with open(log_path, "w") as out:
             self.proc = subprocess.Popen(
                 self.argv,
@@ -213,13 +241,12 @@ class EmbeddedSitl:
         deadline = time.monotonic() + SITL_START_TIMEOUT_S
         while time.monotonic() < deadline and self.proc.poll() is None:
             self.lines = log_path.read_text().splitlines()
-            if any("ready" in line for line in self.lines):
-                return
+            if any(READY_LINE.match(line) for line in self.lines):
+                return True
             time.sleep(0.05)
         self.lines = log_path.read_text().splitlines()
-        tail = "; ".join(self.lines[-3:]) or "no output"
         self.stop()
-        raise FlyError(f"the embedded SITL did not start: {tail}")
+        return False
 
     def stop(self) -> None:
         if self.proc is None or self.proc.poll() is not None:

@@ -198,3 +198,45 @@ def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeyp
     assert [s["name"] for s in summary["stages"]] == ["takeoff", "square"]
     assert summary["stages"][1]["note"] == "aborted: internal error: RuntimeError: boom"
     assert "internal error" in said and "all 4 vehicles landed and disarmed" in said
+
+
+def test_ports_taken_after_they_were_found_free_move_the_embedded_sitl_on(tmp_path, capsys):
+    """Two flights started together both find the mission's base port free; the second
+    simulator's bind then fails. Seen in the suite: fly took the simulator's "Address
+    already in use" for its ready line ("ready" is in "already"), flew another test's
+    simulator and spoiled both flights. Now the error is no ready line, and the embedded
+    SITL is started again on the next free block."""
+    import socket
+
+    from swarmgcs import mission
+    from swarmgcs.fly import READY_LINE, EmbeddedSitl
+    from swarmgcs.link.ports import free_udp_block
+
+    taken = "sitl: error: cannot listen on 127.0.0.1:14541: Address already in use"
+    assert not READY_LINE.match(taken)
+    assert READY_LINE.match("sitl: ready on udp 127.0.0.1:14541-14544, Ctrl-C to stop")
+    base = free_udp_block(4)
+    text = MISSION.read_text().replace("count = 20 ", "count = 4 ")
+    path = tmp_path / "small.toml"
+    path.write_text(text.replace("[sitl]\n", f"[sitl]\nbase_port = {base}\n", 1))
+    sitl = EmbeddedSitl(mission.load(path), 1.0)
+    assert sitl.base_port == base
+    thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    thief.bind(("127.0.0.1", base + 2))  # taken after the check, before the simulator binds
+    try:
+        sitl.start(tmp_path / "sitl.log")
+        try:
+            assert sitl.base_port > base + 2 and sitl.proc.poll() is None
+            assert sitl.urls == f"udpout:127.0.0.1:{sitl.base_port}-{sitl.base_port + 3}"
+            assert sum(bool(READY_LINE.match(line)) for line in sitl.lines) == 1, sitl.lines
+            assert any(f"udp 127.0.0.1:{sitl.base_port} " in line for line in sitl.lines)
+            probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            with pytest.raises(OSError):  # the simulator holds its ports
+                probe.bind(("127.0.0.1", sitl.base_port))
+            probe.close()
+        finally:
+            sitl.stop()
+    finally:
+        thief.close()
+    said = capsys.readouterr().out
+    assert f"tries 127.0.0.1:{sitl.base_port}-{sitl.base_port + 3}" in said
