@@ -114,6 +114,16 @@ def test_event_feed_groups_statustext_and_link_events_and_orders_by_time():
     assert [e.seq for e in feed.lines] == [1, 2, 3, 4, 5]
 
 
+def test_the_safety_rules_acting_are_warnings_in_the_event_pane():
+    feed = EventFeed()
+    for kind in ("fence", "battery", "degraded", "arm_refused", "vehicles_failed", "assign"):
+        feed.push_runner(kind, {"text": kind, "mission_t": 1.0})
+    feed.drain(_gcs(), 1.0, to_mission=lambda t: t)
+    level = {e.text: e.level for e in feed.lines}
+    assert level == {"fence": 2, "battery": 2, "degraded": 2, "arm_refused": 2,
+                     "vehicles_failed": 2, "assign": 0}  # fmt: skip
+
+
 def test_live_source_snapshot_from_a_table_and_a_runner_status():
     frame = MissionFrame(47.0, 8.0, 0.0)
     table = VehicleTable(frame)

@@ -296,6 +296,18 @@ _RUNNER_LEVEL = {
     "landed": 1,
     "reassign": 2,
     "refused": 2,
+    # what an operator must see: the safety rules acting, vehicles left out
+    "fence": 2,
+    "battery": 2,
+    "degraded": 2,
+    "arm_failed": 2,
+    "arm_refused": 2,
+    "vehicles_failed": 2,
+    "vehicles_dropped": 2,
+    "signing_rejected": 2,
+    "outside_command": 2,
+    "regained": 1,
+    "failsafe": 1,
 }
 _LINK_TEXT = {
     "found": (0, "found vehicles {ids}"),
