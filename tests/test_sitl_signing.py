@@ -449,6 +449,8 @@ def signed_gcs(port: int, key: bytes | None, target: int = 1):
             self.use_key(key)
 
         def use_key(self, k: bytes | None) -> None:
+            # signing needs MAVLink 2 from the start (tests/conftest.py says why)
+            assert self.m.WIRE_PROTOCOL_VERSION == "2.0", self.m.WIRE_PROTOCOL_VERSION
             if k is None:
                 self.m.disable_signing()
             else:  # accept all, so that unverified frames are seen (and counted)
