@@ -24,7 +24,7 @@ MISSION = """name = "networks"
 [sitl]
 count = {count}
 layout = "random"
-spread = 150.0
+spread = 100.0
 min_separation = 4.0
 seed = 3
 base_port = {port}
@@ -40,8 +40,8 @@ kind = "takeoff"
 altitude = 8.0
 [[stage]]
 kind = "formation"
-name = "ring"
-shape = "circle"
+name = "grid"
+shape = "grid"
 spacing = 5.0
 altitude = 12.0
 tolerance = 0.5
@@ -97,7 +97,7 @@ def test_a_truth_log_past_250_names_the_pair_by_vehicle_id(tmp_path):
 
 
 @pytest.mark.slow
-def test_260_vehicles_on_two_networks_fly_a_ring_and_land(tmp_path):
+def test_260_vehicles_on_two_networks_fly_a_grid_and_land(tmp_path):
     # vehicle 258 (network 1, system id 2) refuses to arm: the fault, the refusal and the
     # summary all name it 258, and the other 259 fly on
     fault = (
@@ -119,8 +119,8 @@ def test_260_vehicles_on_two_networks_fly_a_ring_and_land(tmp_path):
     assert summary["landed"] == 260
     assert list(summary["dropped"]) == ["258"]
     assert "Compass not calibrated" in summary["dropped"]["258"]
-    ring = summary["stages"][1]
-    assert ring["completed"] and ring["final_rms_m"] <= 0.5
+    grid = summary["stages"][1]
+    assert grid["completed"] and grid["final_rms_m"] <= 0.5
     truth = true_min_separation(
         flight / "truth.csv", vehicle_ids=list(range(1, 251)) + list(range(257, 267))
     )

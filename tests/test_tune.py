@@ -335,7 +335,11 @@ def test_a_slower_airframe_is_tuned_and_flies_under_tolerance(tmp_path):
     paper's gains overshoots the triangle past its tolerance; `tune` on that flight
     recommends smaller gains; flown with them the overshoot is under the tolerance."""
     soft = tmp_path / "soft.toml"
-    soft.write_text(_with(MISSION.read_text(), airframe="f450-soft"))
+    # ten vehicles, not the paper's twenty: the same airframe and law, half the flying and
+    # fitting (the paper's twenty are tuned above)
+    text = MISSION.read_text().replace("count = 20 ", "count = 10 ", 1)
+    assert "count = 10 " in text
+    soft.write_text(_with(text, airframe="f450-soft"))
     first = _fly(soft, tmp_path / "first")
     tolerance = 0.5
     assert _triangle(first)["max_overshoot_m"] > tolerance
