@@ -35,7 +35,8 @@ from swarmgcs.link.gcs import GroundStation
 from swarmgcs.link.ports import free_udp_block
 from swarmgcs.link.signatures import load_key
 from swarmgcs.link.urls import Scheme, parse_urls
-from swarmgcs.runner import COMPLETED_WITH_LOSSES, Command, Request, Runner
+from swarmgcs.operator import Command, Request
+from swarmgcs.runner import COMPLETED_WITH_LOSSES, Runner
 
 PROG = "swarmgcs fly"
 SITL_START_TIMEOUT_S = 60.0

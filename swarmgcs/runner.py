@@ -20,7 +20,6 @@ operator is told.
 from __future__ import annotations
 
 import asyncio
-import enum
 import math
 import multiprocessing
 import sys
@@ -44,6 +43,7 @@ from swarmgcs.link.gcs import EventKind, GroundStation, LinkEvent
 from swarmgcs.link.modes import ModeIntent
 from swarmgcs.link.state import PositionGate
 from swarmgcs.mission import FormationStage, LandStage, Mission, TakeoffStage
+from swarmgcs.operator import Command, Request, VehicleActions
 
 _REFUSED_FOR_NOW = frozenset({MavResult.FAILED, MavResult.TEMPORARILY_REJECTED})
 """A refusal that may clear (ArduPilot says FAILED where PX4 says TEMPORARILY_REJECTED)."""
@@ -108,32 +108,6 @@ class _Solving:
     """perf_counter() s when it was asked."""
     ticks_at: int
     """status.ticks when it was asked."""
-
-
-class Command(enum.Enum):
-    """What an operator can ask of a running mission (CLI signals and the TUI alike)."""
-
-    PAUSE = "pause"
-    """Hold every vehicle where it is; the stage's clock stops."""
-    RESUME = "resume"
-    SKIP = "skip"
-    """End the current stage and go on to the next."""
-    LAND_ALL = "land all"
-    RTL_ALL = "rtl all"
-    LAND = "land"
-    """Land the selected vehicles; the others fly on without them."""
-    RTL = "rtl"
-    DISARM = "disarm"
-    """Disarm the selected vehicles: only on the ground, unless forced."""
-    INTERRUPT = "interrupt"
-    """Ctrl-C / SIGTERM: hold, then land (or RTL) as the mission's safety.end says."""
-
-
-@dataclass(frozen=True)
-class Request:
-    command: Command
-    sysids: tuple[int, ...] = ()
-    force: bool = False
 
 
 class MissionAbort(Exception):  # noqa: N818 - an outcome, not an error
@@ -233,6 +207,8 @@ class Runner:
         self._tasks: set[asyncio.Task[Any]] = set()
         """Background commands (BRAKE or GUIDED for degraded vehicles)."""
         s = self.mission.safety
+        self.actions = VehicleActions(self.gcs, self.emit)
+        """The operator's land / RTL / disarm of selected vehicles (swarmgcs/operator.py)."""
         self.rules = safety.Rules.of(s)
         """The ``[safety]`` rules (swarmgcs/safety.py): asked once per tick what to do; the
         runner acts on the answer."""
@@ -666,27 +642,16 @@ class Runner:
         return outcome
 
     async def _take_out(self, req: Request) -> None:
-        """LAND, RTL or DISARM selected vehicles: they leave the mission, the rest fly on."""
+        """LAND, RTL or DISARM selected vehicles: they leave the mission, the rest fly on
+        (carried out by swarmgcs/operator.py's VehicleActions, as without a mission)."""
         c = req.command
         if c in (Command.LAND, Command.RTL):
             ids = [s for s in req.sysids if s in self.sysids]
-            self.landed_ids.update(ids)
-            fleet = self.gcs.fleet.land if c is Command.LAND else self.gcs.fleet.rtl
-            self.gcs.stop_setpoints(ids)
-            res = await fleet(ids, check=False)
-            self.emit(
-                "vehicles_out",
-                f"{c.value} vehicles {ids}: {len(res.succeeded)} ok, failed {res.failed}",
-                sysids=ids,
-            )
+            self.landed_ids.update(ids)  # out of the law before the command goes
+            await self.actions.take_out(c, ids)
         elif c is Command.DISARM:
-            res = await self.gcs.fleet.disarm(list(req.sysids), force=req.force, check=False)
+            res = await self.actions.disarm(req.sysids, force=req.force)
             self.landed_ids.update(res.succeeded)  # a disarmed vehicle is out of the mission
-            self.emit(
-                "disarm",
-                f"disarm {list(req.sysids)}: ok {res.succeeded}, "
-                f"failed {[f'{s}: {res.errors[s]}' for s in res.failed]}",
-            )
 
     async def _handle_requests_descending(self) -> None:
         """While the swarm comes down: land/RTL (all or selected) and disarm still act;

@@ -2,7 +2,7 @@
 
 Passive view: a 5 Hz timer takes one :class:`~swarmgcs.tui.model.Snapshot` from the
 source and hands it to every widget; nothing else reads the runner or the link. Commands
-(keys, buttons, the command palette) become a :class:`~swarmgcs.runner.Request` passed to
+(keys, buttons, the command palette) become a :class:`~swarmgcs.operator.Request` passed to
 ``commands.request`` -- the runner's own queue, the path the CLI's Ctrl-C takes -- or,
 without a mission, :class:`~swarmgcs.tui.commands.LinkCommands`. The runner runs in its
 own asyncio task beside the app (:func:`fly_with_tui`), so closing or crashing the TUI
@@ -31,7 +31,7 @@ from textual.message import Message
 from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Label, Static
 
-from swarmgcs.runner import Command, Request
+from swarmgcs.operator import Command, Request
 
 from .commands import LinkCommands
 from .model import Snapshot, SnapshotSource, compact_ids

@@ -5,7 +5,8 @@ with no mission at all, and ``swarmgcs fly --tui`` (:class:`~swarmgcs.tui.app.Fl
 which switches to it when its mission has ended. The commands are the safe ones only:
 land or RTL all or the selected vehicles, and disarm vehicles that are on the ground
 (never forced). :class:`LinkCommands` carries them out with the ground station's fleet
-operations, the same calls the runner makes for the same :class:`~swarmgcs.runner.Request`.
+operations through :class:`~swarmgcs.operator.VehicleActions`, the code the runner uses
+for the same :class:`~swarmgcs.operator.Request`.
 """
 
 from __future__ import annotations
@@ -15,13 +16,9 @@ from collections.abc import Callable
 from typing import Any
 
 from swarmgcs.link.gcs import GroundStation
-from swarmgcs.runner import Command, Request
+from swarmgcs.operator import SAFE_COMMANDS, Command, Request, VehicleActions
 
 __all__ = ["SAFE_COMMANDS", "LinkCommands"]
-
-SAFE_COMMANDS = frozenset({Command.LAND_ALL, Command.RTL_ALL, Command.LAND, Command.RTL,
-                           Command.DISARM})
-"""What an operator may do without a mission (disarm only unforced: on the ground)."""
 
 
 class LinkCommands:
@@ -43,6 +40,8 @@ class LinkCommands:
         self.gcs = gcs
         self.on_event = on_event
         self.clock = clock or gcs.now
+        self.actions = VehicleActions(gcs, self.emit)
+        """The same land / RTL / disarm as a running mission's (swarmgcs/operator.py)."""
         self._queue: asyncio.Queue[Request | None] = asyncio.Queue()
         self.done: list[tuple[Request, Any]] = []
         """Every request acted on, with its FleetResult (or the reason it was refused)."""
@@ -92,17 +91,8 @@ class LinkCommands:
         return [int(s) for s in ids[keep]]
 
     async def _act(self, req: Request) -> Any:
-        c, fleet = req.command, self.gcs.fleet
+        c = req.command
         if c is Command.DISARM:
-            ids = list(req.sysids)
-            res = await fleet.disarm(ids, force=False, check=False)
-            self.emit("disarm", f"disarm {ids}: ok {res.succeeded}, "
-                      f"failed {[f'{s}: {res.errors[s]}' for s in res.failed]}")
-            return res
+            return await self.actions.disarm(req.sysids, force=False)
         ids = self._flying() if c in (Command.LAND_ALL, Command.RTL_ALL) else list(req.sysids)
-        how = "land" if c in (Command.LAND_ALL, Command.LAND) else "rtl"
-        self.gcs.stop_setpoints(ids)
-        res = await (fleet.land if how == "land" else fleet.rtl)(ids, check=False)
-        self.emit("vehicles_out", f"{how} vehicles {ids}: {len(res.succeeded)} ok, "
-                  f"failed {res.failed}", sysids=ids)
-        return res
+        return await self.actions.take_out(c, ids)

@@ -5,7 +5,7 @@ pause, resume or skip, so the commands are the safe ones only: land or RTL all o
 selected vehicles, and disarm vehicles that are on the ground (never forced).
 :class:`~swarmgcs.tui.commands.LinkCommands` carries them out with the ground station's
 fleet operations, the same calls the runner makes for the same
-:class:`~swarmgcs.runner.Request`; ``fly --tui`` switches to it when its mission has ended.
+:class:`~swarmgcs.operator.Request`; ``fly --tui`` switches to it when its mission has ended.
 (``LinkCommands`` and ``SAFE_COMMANDS`` live in :mod:`swarmgcs.tui.commands`, which
 :mod:`swarmgcs.tui.app` uses too; they are importable from here as well.)
 
