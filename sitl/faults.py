@@ -242,6 +242,40 @@ def _fault(index: int, table: Any) -> Fault:
     return Fault(index, kind, tuple(ids), at, duration, **extra)
 
 
+def random_schedule(
+    seed: int, vehicles: int, *, count: int, start_s: float, end_s: float
+) -> list[dict[str, Any]]:
+    """A chaos schedule: ``count`` faults drawn from ``seed``, each on a different vehicle
+    (system ids 1..``vehicles``), at a time in [``start_s``, ``end_s``) of simulated time,
+    as ``[[fault]]`` tables (:func:`parse` takes them). Every kind may come up: a link cut
+    one way or both, for good or for 5-25 s; a motor; a battery draining 50-150 times too
+    fast; a GPS fix lost for good or for 2-8 s; a reboot of 3-8 s; a vehicle that refuses
+    to arm (from the start). The same seed gives the same schedule."""
+    rng = np.random.default_rng([seed, _SEED_TAG])
+    struck = rng.choice(np.arange(1, vehicles + 1), size=min(count, vehicles), replace=False)
+    tables: list[dict[str, Any]] = []
+    for v in sorted(int(x) for x in struck):
+        kind = str(rng.choice(KINDS))
+        t: dict[str, Any] = {"kind": kind, "vehicles": [v]}
+        t["at"] = 0.0 if kind == "refuse_arm" else round(float(rng.uniform(start_s, end_s)), 1)
+        if kind == "link_down":
+            t["direction"] = str(rng.choice(DIRECTIONS))
+            if rng.random() < 0.5:
+                t["duration"] = round(float(rng.uniform(5.0, 25.0)), 1)
+        elif kind == "motor":
+            t["motor"] = int(rng.integers(1, 5))
+        elif kind == "battery":
+            t["drain"] = round(float(rng.uniform(50.0, 150.0)), 1)
+        elif kind == "gps_loss":
+            if rng.random() < 0.5:
+                t["duration"] = round(float(rng.uniform(2.0, 8.0)), 1)
+        elif kind == "reboot":
+            t["duration"] = round(float(rng.uniform(3.0, 8.0)), 1)
+        tables.append(t)
+    parse({"fault": tables})  # what is drawn is always a valid schedule
+    return tables
+
+
 def parse(data: Mapping[str, Any]) -> tuple[Fault, ...]:
     """A decoded TOML document -> its faults in file order; FaultError if anything is off."""
     for key in data:

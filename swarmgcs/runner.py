@@ -51,13 +51,18 @@ PREDICT_MAX_S = 1.0
 """s: the longest a neighbour's last report is advanced by its velocity for the law."""
 COMPLETED_WITH_LOSSES = "completed with losses"
 """The result of a mission whose every stage completed and whose every vehicle still heard
-landed, but some were lost on the way (``summary["lost"]`` says when and where)."""
+landed, but some were lost on the way (``summary["lost"]`` says when and where) or were
+left a formation on their own (``summary["left_on_their_own"]``: disarmed in flight, or
+switched out of the guided mode by their own failsafe)."""
 AIRBORNE_Z_M = safety.AIRBORNE_Z_M
 """m above the origin: a vehicle higher is in the air (separation, keep-outs)."""
 HOLD_BEFORE_LAND_S = 1.0
 """s (simulated): how long an interrupted swarm is held before it is landed."""
 TAKEOFF_BAND_M = 0.5
 """m: a vehicle has taken off when it is this close to the take-off altitude."""
+LEFT_GUIDED_S = 2.0
+"""s (mission): a vehicle in a formation stage out of its guided mode this long, though
+nobody here asked, has left the mission (its own failsafe; a short dip is not taken)."""
 DESCENT_POLL_S = 0.5
 """s (mission): how often a descending swarm is checked for touchdown and disarm."""
 REPORT_PERIOD_S = 1.0
@@ -212,6 +217,18 @@ class Runner:
         self.rules = safety.Rules.of(s)
         """The ``[safety]`` rules (swarmgcs/safety.py): asked once per tick what to do; the
         runner acts on the answer."""
+        self.left_on_their_own: dict[int, dict[str, Any]] = {}
+        """Vehicle id -> when (mission s), where (ENU m) and why a vehicle left a formation
+        stage without being asked: seen disarmed (a crash, a reboot), or out of the guided
+        mode for LEFT_GUIDED_S (its own failsafe: LAND, RTL)."""
+        self._guided_mode: np.ndarray | None = None
+        """(N,) each vehicle's guided mode as HEARTBEAT.custom_mode (its family's), once a
+        formation stage has asked."""
+        self._away_since = np.full(len(self.sysids), np.nan)
+        self._was_armed = np.zeros(len(self.sysids), dtype=bool)
+        """(N,) seen armed in a formation stage: only such a vehicle can disarm in flight."""
+        """Mission s since each vehicle in a formation stage shows a mode other than its
+        family's guided one (NaN: in it)."""
         self.fence_clamps: dict[int, int] = {}
         """Vehicle id -> setpoints sent to it that the geofence moved (summary)."""
         self._fence_told: set[int] = set()
@@ -355,11 +372,20 @@ class Runner:
                 "outcome": None,
             }
             self._awaiting.add(sysid)
+            blind = ""
+            how = self.mission.safety.gcs_failsafe
+            if act and how != "keep" and float(t.alt_rel[r]) > AIRBORNE_Z_M:
+                # A radio that only lost its downlink still hears us, and then the vehicle's
+                # GCS failsafe never trips: told blind, it comes down as if it had.
+                self.gcs.stop_setpoints([sysid])
+                fleet = self.gcs.fleet.land if how == "land" else self.gcs.fleet.rtl
+                self._background(fleet([sysid], check=False), blind=True)
+                blind = f"; {how.upper()} sent blind (it may still hear us)"
             self.emit(
                 "lost",
                 f"vehicle {sysid} lost: last heard at {self.lost_log[sysid]['last_heard_s']:.1f} s"
                 f" at E {enu[0]:.1f} N {enu[1]:.1f} U {enu[2]:.1f} m; the others keep clear of"
-                " it and the column below it",
+                f" it and the column below it{blind}",
                 sysid=sysid,
                 **{
                     k2: v
@@ -573,6 +599,8 @@ class Runner:
                 result = COMPLETED_WITH_LOSSES  # every vehicle still heard is down
             else:
                 result = f"{len(self.sysids) - landed} vehicles not landed"
+        if result == "ok" and self.left_on_their_own:
+            result = COMPLETED_WITH_LOSSES  # every vehicle down, some left by themselves
         return {
             "result": result,
             "mission": self.mission.name,
@@ -592,6 +620,9 @@ class Runner:
             "autopilots": self._autopilot_counts(),
             "failsafe_params": {str(s): p for s, p in sorted(self.failsafe_params.items())},
             "fence_clamps": {str(s): n for s, n in sorted(self.fence_clamps.items())},
+            "left_on_their_own": {
+                str(s): e for s, e in sorted(self.left_on_their_own.items())
+            },
         }
 
     def _autopilot_counts(self) -> dict[str, int]:
@@ -990,6 +1021,7 @@ class Runner:
                     res.skipped = True
                     break
                 self._watch_degraded()
+                self._watch_disarmed()
                 if solving is not None and solving.future.done():
                     members, goals_of, starts = self._assigned(solving)
                     solving, assigned = None, True
@@ -1103,14 +1135,65 @@ class Runner:
             self.emit("rejoin", f"{compact_ids(back)}: position believed again, rejoining")
             self._background(self.gcs.fleet.set_mode(ModeIntent.GUIDED, back, check=False))
 
-    def _background(self, coro) -> None:
-        """Commands that must not stall the tick (their outcome is logged when done)."""
+    def _watch_disarmed(self) -> None:
+        """A vehicle in the mission that shows disarmed though nobody here asked (a crash,
+        a reboot, another ground station), or that has shown a mode other than its
+        family's guided one for LEFT_GUIDED_S (its own failsafe switched it to LAND or RTL),
+        leaves the mission at once, so the others are re-assigned instead of waiting on a
+        goal it will never reach. It is told, named in the summary's ``dropped`` and
+        ``left_on_their_own`` (when, where, why), and the mission counts it a loss."""
+        t = self.gcs.table
+        if self._guided_mode is None:
+            self._guided_mode = np.array([
+                self.gcs.family(s).intents[ModeIntent.GUIDED].custom_mode for s in self.sysids
+            ])  # fmt: skip
+        member = self.in_mission()
+        armed = np.asarray(t.armed[self.rows], dtype=bool)
+        mode = np.asarray(t.custom_mode[self.rows])
+        now = self.now()
+        away = member & armed & (mode >= 0) & (mode != self._guided_mode)
+        self._away_since[~away] = np.nan
+        self._away_since[away & np.isnan(self._away_since)] = now
+        self._was_armed |= armed
+        rows = self.rules.left_on_their_own(
+            armed,
+            member,
+            away_s=now - self._away_since,
+            after_s=LEFT_GUIDED_S,
+            was_armed=self._was_armed,
+        )
+        if not rows:
+            return
+        p, when = self.positions(), round(now, 2)
+        ids = [self.sysids[k] for k in rows]
+        for sysid, k in zip(ids, rows, strict=True):
+            where = [round(float(x), 1) for x in p[k]]
+            if armed[k]:
+                label = getattr(t.mode[self.rows[k]], "label", f"custom mode {mode[k]}")
+                why = f"switched to {label} by itself (its own failsafe)"
+            else:
+                why = "disarmed in flight (a crash, a reboot, another ground station)"
+            self.left_on_their_own[sysid] = {"t_s": when, "where_enu_m": where, "why": why}
+            self.dropped[sysid] = f"{why} at {when:g} s, last at {where} m (ENU)"
+        self.landed_ids.update(ids)
+        self.gcs.stop_setpoints(ids)
+        self.emit(
+            "vehicles_dropped",
+            f"left the mission on their own: "
+            f"{grouped_lines({s: self.left_on_their_own[s]['why'] for s in ids})}; "
+            "the others fly on",
+            sysids=ids,
+        )
+
+    def _background(self, coro, *, blind: bool = False) -> None:
+        """Commands that must not stall the tick (their outcome is logged when done;
+        ``blind``: sent to a vehicle we cannot hear, so no answer is no news)."""
         task = asyncio.ensure_future(coro)
         self._tasks.add(task)
 
         def done(tk: asyncio.Task) -> None:
             self._tasks.discard(tk)
-            if tk.cancelled():
+            if tk.cancelled() or blind:
                 return
             exc = tk.exception()
             res = tk.result() if exc is None else None

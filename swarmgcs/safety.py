@@ -289,6 +289,30 @@ class Rules:
             return Regained.REJOIN
         return Regained.LAND
 
+    @staticmethod
+    def left_on_their_own(
+        armed: np.ndarray,
+        in_mission: np.ndarray,
+        *,
+        away_s: np.ndarray,
+        after_s: float,
+        was_armed: np.ndarray | None = None,
+    ) -> tuple[int, ...]:
+        """Rows of vehicles in a formation stage's mission that left it though nobody here
+        asked: seen disarmed after they had been armed (``was_armed``; None: all were; a
+        crash, a reboot, another ground station), or out of their guided mode for
+        ``after_s`` or more (``away_s``: how long, NaN when in it; their own failsafe).
+        Neither comes back by itself: they leave the mission (the others are re-assigned)
+        and count as a loss."""
+        member = np.asarray(in_mission, dtype=bool)
+        with np.errstate(invalid="ignore"):
+            away = np.asarray(away_s, dtype=float) >= after_s
+        disarmed = ~np.asarray(armed, dtype=bool)
+        if was_armed is not None:
+            disarmed &= np.asarray(was_armed, dtype=bool)
+        gone = member & (disarmed | away)
+        return tuple(np.flatnonzero(gone).tolist())
+
     def battery(self, percent: np.ndarray, in_mission: np.ndarray) -> LandSome | None:
         """Vehicles in the mission whose reported battery ``percent`` (N,) is under
         ``battery_land_pct`` (0: never) leave it by ``battery_action``."""

@@ -224,3 +224,20 @@ def test_a_goal_inside_the_fence_but_not_its_margin_is_refused(tmp_path):
         mission_mod.check_feasible(mission_mod.load(tight), m.sitl.count)
     tight.write_text(text.replace("geofence_radius = 300.0", f"geofence_radius = {radius + 1.5}"))
     mission_mod.check_feasible(mission_mod.load(tight), m.sitl.count)
+
+
+def test_a_vehicle_in_the_mission_seen_disarmed_or_long_out_of_guided_is_out():
+    armed = np.array([True, False, False, True, True])
+    in_mission = np.array([True, True, False, True, True])
+    away = np.array([np.nan, np.nan, np.nan, 2.0, 1.9])  # s out of the guided mode
+    rows = safety.Rules.left_on_their_own(armed, in_mission, away_s=away, after_s=2.0)
+    assert rows == (1, 3)  # disarmed; out of guided 2 s (1.9 s is a dip, not yet)
+    none = safety.Rules.left_on_their_own(
+        np.ones(3, bool), np.ones(3, bool), away_s=np.full(3, np.nan), after_s=2.0
+    )
+    assert none == ()
+    never = safety.Rules.left_on_their_own(
+        np.zeros(2, bool), np.ones(2, bool), away_s=np.full(2, np.nan), after_s=2.0,
+        was_armed=np.array([True, False]),
+    )  # fmt: skip
+    assert never == (0,)  # one never armed cannot have disarmed in flight

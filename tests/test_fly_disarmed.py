@@ -1,0 +1,135 @@
+"""A vehicle disarmed in flight without being asked (issue 13: a crash, a reboot, its own
+failsafe, another ground station) leaves the mission at once: the others are re-assigned
+and complete the formation, the summary names it (when, where) and counts it a loss.
+Before, it stayed a member of the formation and the stage timed out waiting on its goal
+(the chaos runs of bench/chaos.py, seeds 3-5). The bundled simulator in process, in
+virtual time; safety by the simulator's truth."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from inprocess import InProcessSitl, flying
+from virtualtime import run_virtual
+
+from swarmgcs import mission as mission_mod
+from swarmgcs.link.gcs import GroundStation
+from swarmgcs.runner import COMPLETED_WITH_LOSSES, Runner
+
+MISSION = """
+name = "disarmed"
+[sitl]
+count = 5
+home = [47.397742, 8.545594, 488.0]
+layout = "grid"
+spread = 12.0
+seed = 4
+[control]
+T = 0.1
+[[stage]]
+kind = "takeoff"
+altitude = 5.0
+timeout = 40.0
+[[stage]]
+kind = "formation"
+name = "square"
+shape = "square"
+spacing = 6.0
+altitude = 10.0
+tolerance = 0.5
+hold = {hold}
+timeout = 90.0
+[[stage]]
+kind = "land"
+timeout = 90.0
+"""
+ROW = 2  # vehicle 3
+AFTER_S = 6.0  # s into the square, while the square is still forming
+
+
+async def fly_disarming(path: Path, strike=None):
+    """Returns (summary, what the runner said, truth); ``strike(sim)`` AFTER_S into the
+    square (default: vehicle 3 disarmed at once, as a crash or a reboot does)."""
+    m = mission_mod.load(path)
+    sim = InProcessSitl.for_mission(m)
+    truth: dict = {"min_m": math.inf, "at": None}
+    async with GroundStation(origin=m.sitl.home) as gcs, flying(sim, gcs):
+        ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
+        runner = Runner(m, gcs, ids, out=io.StringIO())
+
+        async def watch() -> None:
+            square_at = None
+            while True:
+                await asyncio.sleep(0.05)
+                now, p = sim.world.time_s, sim.world.position_enu
+                if runner.status.stage == "square" and square_at is None:
+                    square_at = now
+                if square_at is not None and truth["at"] is None and now - square_at >= AFTER_S:
+                    truth["at"], truth["z"] = now, float(p[ROW, 2])
+                    if strike is None:
+                        sim.fleet.disarm_now(ROW, "Crash: Disarming")  # it falls
+                    else:
+                        strike(sim)
+                if truth["at"] is not None and "down_at" not in truth and p[ROW, 2] < 0.3:
+                    truth["down_at"] = now
+                up = np.flatnonzero(p[:, 2] > 1.0)
+                if up.size >= 2:
+                    d = np.linalg.norm(p[up, None] - p[None, up], axis=2)
+                    d[np.diag_indices_from(d)] = np.inf
+                    truth["min_m"] = min(truth["min_m"], float(d.min()))
+
+        watcher = asyncio.ensure_future(watch())
+        try:
+            summary = await runner.run()
+        finally:
+            watcher.cancel()
+        truth["final_z"] = sim.world.position_enu[:, 2].copy()
+        return summary, runner.out.getvalue(), truth
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_vehicle_disarmed_in_flight_leaves_and_the_others_complete_the_square(tmp_path):
+    path = tmp_path / "disarmed.toml"
+    path.write_text(MISSION.format(hold=5.0))
+    summary, said, truth = run_virtual(fly_disarming(path), timeout=400.0)
+    assert truth["at"] is not None and truth["z"] > 5.0  # it was flying when it stopped
+    square = next(s for s in summary["stages"] if s["name"] == "square")
+    assert square["completed"] and square["final_rms_m"] < 0.5, summary["stages"]
+    assert summary["result"] == COMPLETED_WITH_LOSSES, summary["result"]
+    assert list(summary["left_on_their_own"]) == ["3"]
+    entry = summary["left_on_their_own"]["3"]
+    assert entry["where_enu_m"][2] > 0.0 and entry["t_s"] > 0.0
+    assert entry["why"].startswith("disarmed in flight")
+    assert "disarmed in flight" in summary["dropped"]["3"]
+    assert "left the mission on their own: vehicle 3: disarmed in flight" in said
+    assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()
+    assert truth["min_m"] >= 2.0, truth
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_vehicle_that_still_hears_us_when_lost_is_landed_blind(tmp_path):
+    """Only vehicle 3's downlink dies: the ground station loses it, but it still hears our
+    heartbeats, so its GCS failsafe never trips and it would hover where it was. The
+    ground station sends it LAND blind; by the truth it is down while the others still
+    fly the square. (They do not complete it here: its keep-out, grown to 12 m, covers the
+    square's goals; noted in issue 13.)"""
+    path = tmp_path / "downlink.toml"
+    path.write_text(MISSION.format(hold=40.0))
+
+    def downlink_dies(sim) -> None:
+        sim.fleet.set_link(ROW, up=True, down=False)
+
+    summary, said, truth = run_virtual(fly_disarming(path, downlink_dies), timeout=400.0)
+    assert "vehicle 3 lost" in said and "LAND sent blind" in said, said[-2000:]
+    square = next(s for s in summary["stages"] if s["name"] == "square")
+    assert list(summary["lost"]) == ["3"] and summary["result"] != "ok"
+    # down within half a minute of the cut (5 s to be found lost, then about 10 m at LAND's
+    # descent rate), long before the mission's own land stage
+    assert truth["down_at"] - truth["at"] < 30.0, truth
+    assert truth["down_at"] < truth["at"] + square["duration_s"]
+    assert (truth["final_z"] < 0.3).all() and truth["min_m"] >= 2.0, truth
