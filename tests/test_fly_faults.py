@@ -189,3 +189,29 @@ def test_a_gps_fix_lost_for_4_s_in_the_square_is_held_then_rejoins(tmp_path):
     at = land["mission_t"] - 1.0 + (9.0 - held["mission_t"])
     up = two[np.argmin(np.abs(two[:, 0] - at)), 7]
     assert abs(up - 10.0) < 1.0, up
+
+
+@pytest.mark.slow  # a flight on the embedded SITL at x4
+@pytest.mark.timeout(240)
+def test_a_motor_failure_in_the_square_the_others_keep_clear_and_complete(tmp_path):
+    """Issue 13's "a motor failure on one vehicle in formation: the others keep clear and
+    complete". Vehicle 2's motor 1 stops in the square: it tumbles, falls and crashes
+    ("Crash: Disarming"); seen disarmed in flight it leaves the mission at once, the other
+    three are re-assigned and complete the square; the flight ends completed with losses
+    (exit 3) naming it; nobody flying came within 3 m of another (truth)."""
+    faults = '[[sitl.fault]]\nkind = "motor"\nvehicles = [2]\nat = 10.0\nmotor = 1\n'
+    path = write(tmp_path, "motor", faults)
+    out = fly(path, tmp_path / "f")
+    said = out.stdout + out.stderr
+    assert out.returncode == 3, said[-4000:]
+    (flight,) = [p for p in (tmp_path / "f").iterdir() if p.is_dir()]
+    summary = json.loads((flight / "summary.json").read_text())
+    assert summary["result"] == "completed with losses" and summary["landed"] == 4
+    assert all(s["completed"] for s in summary["stages"]), summary["stages"]
+    assert list(summary["left_on_their_own"]) == ["2"], summary
+    assert summary["left_on_their_own"]["2"]["why"].startswith("disarmed in flight")
+    assert "Crash: Disarming" in said  # the vehicle's own words, relayed
+    assert true_min_separation(flight / "truth.csv").min_m >= 3.0
+    rows = np.loadtxt(flight / "truth.csv", delimiter=",", skiprows=1)
+    last = rows[rows[:, 0] == rows[:, 0].max()]
+    assert (last[:, 7] < 0.2).all(), last
