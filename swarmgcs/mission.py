@@ -380,7 +380,12 @@ class Safety:
     """s: plausible reports (and a 3D fix) for this long, and a held vehicle rejoins."""
     lost_keepout_cap_m: float = field(default=10.0, metadata={"min": 0.0})
     """m: a lost vehicle's keep-out grows by its last speed times the time since it was
-    heard, up to this much (the column below it is kept clear too: it may be landing)."""
+    heard (for at most ``lost_keepout_coast_s``), up to this much (the column below it is
+    kept clear too: it may be landing)."""
+    lost_keepout_coast_s: float = field(default=5.0, metadata={"min": 0.0})
+    """s: how long a lost vehicle may fly on at its last speed, so how long its keep-out
+    grows: an autopilot stops a guided target not renewed (ArduPilot GUID_TIMEOUT 3 s,
+    PX4 COM_OF_LOSS_T 1 s) and brakes, then holds or lands where it stopped."""
     lost_keepout_margin_m: float = field(default=2.0, metadata={"min": 0.0})
     """m: added to every lost vehicle's keep-out radius (its size, the GPS error)."""
     lost_keepout_s: float = field(default=120.0, metadata={"min": 0.0})

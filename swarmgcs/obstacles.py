@@ -6,11 +6,15 @@ or descending by its own failsafe (ArduPilot's GCS failsafe lands it where it is
 ground station keeps clear of a *keep-out*: a vertical capsule around the segment from its
 last known position straight down to the ground, of radius
 
-    R = min(speed * age, cap) + margin
+    R = min(speed * min(age, coast), cap) + margin
 
 (``speed`` its last reported horizontal-and-vertical speed, ``age`` the time since its last
-report), so the region grows as it may have moved and covers the column it may be
-descending through. The paper's repulsive potential (eq. 16) then acts on the distance to
+report, ``coast`` how long an autopilot flies on at a target no longer renewed: ArduPilot's
+GUID_TIMEOUT, 3 s, then it brakes and holds or lands where it stopped), so the region grows
+as it may have moved and covers the column it may be descending through. Grown for ever
+instead (speed * age), a vehicle lost while still moving at 0.2 m/s covered 12 m after a
+minute, and the goals of the next formation with it (chaos seed 3's triangle timed out).
+The paper's repulsive potential (eq. 16) then acts on the distance to
 the capsule's surface instead of to a point: zero beyond ``r_s``, at its largest on or
 inside the surface, pointing away from the nearest point of the column.
 """
@@ -47,13 +51,15 @@ def keep_out(
     *,
     cap_m: float,
     margin_m: float,
+    coast_s: float = np.inf,
 ) -> KeepOut:
     """The keep-outs of vehicles last seen at ``last_position`` (K, 3) moving at
-    ``last_velocity`` (K, 3) m/s, ``age`` (K,) s ago: radius min(|v| age, cap) + margin.
-    Unknown velocities count as the cap (the vehicle may be anywhere within it)."""
+    ``last_velocity`` (K, 3) m/s, ``age`` (K,) s ago: radius
+    min(|v| min(age, coast_s), cap) + margin. Unknown velocities count as the cap (the
+    vehicle may be anywhere within it)."""
     p = np.asarray(last_position, dtype=float).reshape(-1, 3)
     v = np.asarray(last_velocity, dtype=float).reshape(-1, 3)
-    a = np.clip(np.nan_to_num(np.asarray(age, dtype=float), nan=0.0), 0.0, None)
+    a = np.clip(np.nan_to_num(np.asarray(age, dtype=float), nan=0.0), 0.0, coast_s)
     speed = np.sqrt((v * v).sum(axis=1))
     grown = np.where(np.isfinite(speed), np.minimum(speed * a, cap_m), cap_m)
     return KeepOut(p.copy(), grown + margin_m)

@@ -330,8 +330,9 @@ class Runner:
         """The keep-outs of the lost vehicles that were in the air, and of those whose
         position is not believed (held: a GPS glitch or no fix, where BRAKE may be refused
         and the vehicle's own failsafe lands it): each last known (believed) position and
-        the column below it, grown by its last speed for the time since that report
-        (``[safety] lost_keepout_*``), until ``lost_keepout_s`` has passed."""
+        the column below it, grown by its last speed for the time since that report (at
+        most ``lost_keepout_coast_s``: then its autopilot has stopped it; ``[safety]
+        lost_keepout_*``), until ``lost_keepout_s`` has passed."""
         s = self.mission.safety
         lost = self.lost_mask() | self.degraded_mask()
         t = self.gcs.table
@@ -347,6 +348,7 @@ class Runner:
             age[keep],
             cap_m=s.lost_keepout_cap_m,
             margin_m=s.lost_keepout_margin_m,
+            coast_s=s.lost_keepout_coast_s,
         )
 
     def _note_lost(self, act: bool = True) -> None:
@@ -620,9 +622,7 @@ class Runner:
             "autopilots": self._autopilot_counts(),
             "failsafe_params": {str(s): p for s, p in sorted(self.failsafe_params.items())},
             "fence_clamps": {str(s): n for s, n in sorted(self.fence_clamps.items())},
-            "left_on_their_own": {
-                str(s): e for s, e in sorted(self.left_on_their_own.items())
-            },
+            "left_on_their_own": {str(s): e for s, e in sorted(self.left_on_their_own.items())},
         }
 
     def _autopilot_counts(self) -> dict[str, int]:

@@ -17,9 +17,10 @@ import pytest
 from inprocess import InProcessSitl, flying
 from virtualtime import run_virtual
 
+from sitl.modes import Mode
 from swarmgcs import mission as mission_mod
 from swarmgcs.link.gcs import GroundStation
-from swarmgcs.runner import COMPLETED_WITH_LOSSES, Runner
+from swarmgcs.runner import COMPLETED_WITH_LOSSES, LEFT_GUIDED_S, Runner
 
 MISSION = """
 name = "disarmed"
@@ -71,6 +72,7 @@ async def fly_disarming(path: Path, strike=None):
                     square_at = now
                 if square_at is not None and truth["at"] is None and now - square_at >= AFTER_S:
                     truth["at"], truth["z"] = now, float(p[ROW, 2])
+                    truth["at_mission_s"] = runner.now()
                     if strike is None:
                         sim.fleet.disarm_now(ROW, "Crash: Disarming")  # it falls
                     else:
@@ -116,8 +118,7 @@ def test_a_vehicle_that_still_hears_us_when_lost_is_landed_blind(tmp_path):
     """Only vehicle 3's downlink dies: the ground station loses it, but it still hears our
     heartbeats, so its GCS failsafe never trips and it would hover where it was. The
     ground station sends it LAND blind; by the truth it is down while the others still
-    fly the square. (They do not complete it here: its keep-out, grown to 12 m, covers the
-    square's goals; noted in issue 13.)"""
+    fly the square, and they complete it."""
     path = tmp_path / "downlink.toml"
     path.write_text(MISSION.format(hold=40.0))
 
@@ -127,9 +128,63 @@ def test_a_vehicle_that_still_hears_us_when_lost_is_landed_blind(tmp_path):
     summary, said, truth = run_virtual(fly_disarming(path, downlink_dies), timeout=400.0)
     assert "vehicle 3 lost" in said and "LAND sent blind" in said, said[-2000:]
     square = next(s for s in summary["stages"] if s["name"] == "square")
-    assert list(summary["lost"]) == ["3"] and summary["result"] != "ok"
+    assert list(summary["lost"]) == ["3"] and summary["result"] == COMPLETED_WITH_LOSSES
+    # the others complete the square: the keep-out stopped growing once vehicle 3's own
+    # autopilot had stopped it (lost_keepout_coast_s); grown for ever it reached 12 m and
+    # covered the square's goals, and the stage timed out
+    assert square["completed"] and square["final_rms_m"] < 0.5, (square, said[-2000:])
     # down within half a minute of the cut (5 s to be found lost, then about 10 m at LAND's
     # descent rate), long before the mission's own land stage
     assert truth["down_at"] - truth["at"] < 30.0, truth
     assert truth["down_at"] < truth["at"] + square["duration_s"]
     assert (truth["final_z"] < 0.3).all() and truth["min_m"] >= 2.0, truth
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_vehicle_its_own_failsafe_switches_to_land_leaves_after_2_s(tmp_path):
+    """Vehicle 3's own autopilot switches it to LAND (a failsafe the ground station did not
+    ask for): after LEFT_GUIDED_S out of GUIDED it leaves the mission, and the other four
+    complete the square without waiting on its goal."""
+    path = tmp_path / "land.toml"
+    path.write_text(MISSION.format(hold=5.0))
+    summary, _said, truth = run_virtual(
+        fly_disarming(path, lambda sim: sim.fleet.set_mode(ROW, Mode.LAND)), timeout=400.0
+    )
+    square = next(s for s in summary["stages"] if s["name"] == "square")
+    assert square["completed"] and square["final_rms_m"] < 0.5, summary["stages"]
+    entry = summary["left_on_their_own"]["3"]
+    assert entry["why"] == "switched to LAND by itself (its own failsafe)", entry
+    # taken out LEFT_GUIDED_S after the switch was seen: its HEARTBEAT (1 Hz) tells the mode
+    assert LEFT_GUIDED_S <= entry["t_s"] - truth["at_mission_s"] <= LEFT_GUIDED_S + 1.3, entry
+    assert summary["result"] == COMPLETED_WITH_LOSSES and list(summary["left_on_their_own"]) == [
+        "3"
+    ]
+    assert truth["down_at"] - truth["at"] < 20.0  # LAND brought it down where it was
+    assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()
+    assert truth["min_m"] >= 2.0, truth
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_mode_flicked_for_1_s_keeps_the_vehicle_in_the_mission(tmp_path):
+    """Out of GUIDED for 1 s (less than LEFT_GUIDED_S: another ground station's mistake put
+    right at once) and back: the vehicle stays in, the mission is clean."""
+    path = tmp_path / "flick.toml"
+    path.write_text(MISSION.format(hold=5.0))
+
+    later: list[asyncio.Future] = []
+
+    def flick(sim) -> None:
+        sim.fleet.set_mode(ROW, Mode.LAND)
+
+        async def back() -> None:
+            await asyncio.sleep(1.0)
+            sim.fleet.set_mode(ROW, Mode.GUIDED)
+
+        later.append(asyncio.ensure_future(back()))
+
+    summary, said, truth = run_virtual(fly_disarming(path, flick), timeout=400.0)
+    assert truth["at"] is not None
+    square = next(s for s in summary["stages"] if s["name"] == "square")
+    assert square["completed"] and square["final_rms_m"] < 0.5, summary["stages"]
+    assert summary["left_on_their_own"] == {} and summary["result"] == "ok", said[-2000:]
+    assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()

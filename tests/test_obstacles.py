@@ -22,6 +22,17 @@ def test_the_keep_out_grows_with_speed_and_time_up_to_its_cap():
     assert one(v=(np.nan, np.nan, np.nan), age=1.0).radius[0] == pytest.approx(12.0)
 
 
+def test_the_keep_out_stops_growing_once_the_autopilot_has_stopped_the_vehicle():
+    """A target not renewed stops (ArduPilot's GUID_TIMEOUT): a vehicle lost at 0.2 m/s
+    covers 0.2 m/s x 5 s, not 0.2 m/s x its whole silence (12 m after a minute)."""
+    v = np.array([[0.2, 0.0, 0.0], [3.0, 0.0, 0.0]])
+    ko = keep_out(np.zeros((2, 3)), v, np.array([60.0, 2.0]), cap_m=10.0, margin_m=2.0,
+                  coast_s=5.0)  # fmt: skip
+    np.testing.assert_allclose(ko.radius, [2.0 + 0.2 * 5.0, 2.0 + 3.0 * 2.0])
+    grown = keep_out(np.zeros((2, 3)), v, np.array([60.0, 2.0]), cap_m=10.0, margin_m=2.0)
+    np.testing.assert_allclose(grown.radius, [12.0, 8.0])  # no coast given: for ever
+
+
 def test_distance_is_to_the_column_below_the_last_position():
     ko = one(top=(0.0, 0.0, 30.0))
     p = np.array([[5.0, 0.0, 30.0], [5.0, 0.0, 10.0], [0.0, 0.0, 35.0], [0.0, 4.0, 0.0]])
