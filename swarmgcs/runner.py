@@ -63,6 +63,12 @@ TAKEOFF_BAND_M = 0.5
 LEFT_GUIDED_S = 2.0
 """s (mission): a vehicle in a formation stage out of its guided mode this long, though
 nobody here asked, has left the mission (its own failsafe; a short dip is not taken)."""
+FALL_SPEED_M_S = 5.0
+"""m/s down: faster than any descent an autopilot commands (ArduCopter's LAND_SPEED 0.5 m/s,
+WPNAV_SPEED_DN at most 5 m/s; PX4's MPC_Z_VEL_MAX_DN 1.5 m/s by default): seen so, and then
+disarmed, a vehicle fell."""
+CRASH_TEXT = "Crash"
+"""How ArduCopter's crash check begins its STATUSTEXT ("Crash: Disarming")."""
 DESCENT_POLL_S = 0.5
 """s (mission): how often a descending swarm is checked for touchdown and disarm."""
 REPORT_PERIOD_S = 1.0
@@ -237,6 +243,11 @@ class Runner:
             max_speed=s.gps_max_speed, error_m=s.gps_error_m, rejoin_s=s.gps_rejoin_s
         )
         self._texts_seen = 0
+        self._falling: dict[int, tuple[float, list[float], float]] = {}
+        """Vehicle id -> when (mission s), where (ENU m) and how fast (m/s down) it was first
+        seen falling while armed (FALL_SPEED_M_S)."""
+        self._crash_said: set[int] = set()
+        """Vehicles that said their crash check's STATUSTEXT (CRASH_TEXT)."""
         """STATUSTEXTs relayed so far: from the first, so what the vehicles said while the
         ground station connected ("GCS Failsafe Cleared") is shown and logged too."""
         self.tick_ms: list[float] = []
@@ -1185,6 +1196,43 @@ class Runner:
             sysids=ids,
         )
 
+    def _watch_falls(self) -> None:
+        """Coming down (land, RTL, an abort), disarmed is landed, unless the vehicle fell: it
+        was seen descending faster than FALL_SPEED_M_S, or said its crash check's
+        STATUSTEXT, and then disarmed. Such a vehicle is on the ground but crashed: named
+        in the summary's ``left_on_their_own`` (when and where it was first seen falling,
+        why), and the mission counts it a loss. (In a formation stage _watch_disarmed takes
+        any vehicle disarmed in flight out at once.)"""
+        self.relay_statustext()  # a crash text that came with the disarm counts now
+        t = self.gcs.table
+        armed = np.asarray(t.armed[self.rows], dtype=bool)
+        v, p, now = self.velocities(), self.positions(), round(self.now(), 2)
+        with np.errstate(invalid="ignore"):
+            falling = armed & (v[:, 2] < -FALL_SPEED_M_S)
+        for k in np.flatnonzero(falling).tolist():
+            where = [round(float(x), 1) for x in p[k]]
+            self._falling.setdefault(self.sysids[k], (now, where, round(float(-v[k, 2]), 1)))
+        fell: dict[int, str] = {}
+        for k, sysid in enumerate(self.sysids):
+            if armed[k] or sysid in self.left_on_their_own:
+                continue
+            seen = self._falling.get(sysid)
+            said = sysid in self._crash_said
+            if seen is None and not said:
+                continue
+            how = [f"seen at {seen[2]:g} m/s down"] if seen else []
+            how += ["its crash check said so"] if said else []
+            why = f"fell while coming down ({', '.join(how)}), then disarmed: a crash"
+            when, where = (seen[0], seen[1]) if seen else (now, [round(float(x), 1) for x in p[k]])
+            self.left_on_their_own[sysid] = {"t_s": when, "where_enu_m": where, "why": why}
+            fell[sysid] = why
+        if fell:
+            self.emit(
+                "vehicles_dropped",
+                f"crashed, not landed: {grouped_lines(fell)}; counted a loss",
+                sysids=sorted(fell),
+            )
+
     def _background(self, coro, *, blind: bool = False) -> None:
         """Commands that must not stall the tick (their outcome is logged when done;
         ``blind``: sent to a vehicle we cannot hear, so no answer is no news)."""
@@ -1343,6 +1391,7 @@ class Runner:
         while self.now() - start < timeout:
             await self._handle_requests_descending()
             self._record_tick(self.positions(), None, descending=True)
+            self._watch_falls()
             if self._landed_count() == len(self.sysids) - int(self.lost_mask().sum()):
                 self.emit("landed", f"all {self._landed_count()} vehicles landed and disarmed")
                 return True
@@ -1423,6 +1472,8 @@ class Runner:
         self._texts_seen = self.gcs.statustext_total
         by_text: dict[str, list[int]] = {}
         for _t, sysid, severity, text in fresh:
+            if str(text).startswith(CRASH_TEXT):
+                self._crash_said.add(int(sysid))
             if severity <= REASON_SEVERITY and sysid in self._ids_set:
                 by_text.setdefault(str(text), []).append(int(sysid))
         for text, ids in by_text.items():

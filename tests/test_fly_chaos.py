@@ -114,10 +114,14 @@ def assert_survived(out: subprocess.CompletedProcess, flight: Path, tables: list
         (v,) = t["vehicles"]
         if t["kind"] == "link_down" and "duration" not in t and t["direction"] != "up":
             assert str(v) in summary["lost"] and summary["result"] != "ok", (t, summary)
-        if t["kind"] == "motor":  # named as fallen (lost or seen disarmed): a loss
-            # (struck after the formations, in the land stage or on the ground, it is not
-            # named: bench/chaos.py seed 4; a crash while landing counts as landed)
+        if t["kind"] == "motor":
+            # struck in the air (by the truth), it fell: named (lost, or left on its own:
+            # disarmed in a formation, or crashed while coming down) and the result a loss;
+            # struck on the ground it never flew again, and nothing need be said
+            mine = rows[(rows[:, 1] == v) & (rows[:, 0] >= t["at"])]
             fell = str(v) in summary["lost"] or str(v) in summary["left_on_their_own"]
+            if mine.size and mine[0, 7] > 1.0:
+                assert fell, (t, summary)
             assert not fell or summary["result"] != "ok", (t, summary)
         if t["kind"] == "refuse_arm":
             assert "Compass not calibrated" in summary["dropped"].get(str(v), ""), summary

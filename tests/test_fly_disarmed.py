@@ -17,10 +17,11 @@ import pytest
 from inprocess import InProcessSitl, flying
 from virtualtime import run_virtual
 
+from sitl import faults
 from sitl.modes import Mode
 from swarmgcs import mission as mission_mod
 from swarmgcs.link.gcs import GroundStation
-from swarmgcs.runner import COMPLETED_WITH_LOSSES, LEFT_GUIDED_S, Runner
+from swarmgcs.runner import COMPLETED_WITH_LOSSES, FALL_SPEED_M_S, LEFT_GUIDED_S, Runner
 
 MISSION = """
 name = "disarmed"
@@ -53,9 +54,9 @@ ROW = 2  # vehicle 3
 AFTER_S = 6.0  # s into the square, while the square is still forming
 
 
-async def fly_disarming(path: Path, strike=None):
-    """Returns (summary, what the runner said, truth); ``strike(sim)`` AFTER_S into the
-    square (default: vehicle 3 disarmed at once, as a crash or a reboot does)."""
+async def fly_disarming(path: Path, strike=None, stage: str = "square", after_s: float = AFTER_S):
+    """Returns (summary, what the runner said, truth); ``strike(sim)`` ``after_s`` into
+    ``stage`` (default: vehicle 3 disarmed at once, as a crash or a reboot does)."""
     m = mission_mod.load(path)
     sim = InProcessSitl.for_mission(m)
     truth: dict = {"min_m": math.inf, "at": None}
@@ -68,9 +69,9 @@ async def fly_disarming(path: Path, strike=None):
             while True:
                 await asyncio.sleep(0.05)
                 now, p = sim.world.time_s, sim.world.position_enu
-                if runner.status.stage == "square" and square_at is None:
+                if runner.status.stage == stage and square_at is None:
                     square_at = now
-                if square_at is not None and truth["at"] is None and now - square_at >= AFTER_S:
+                if square_at is not None and truth["at"] is None and now - square_at >= after_s:
                     truth["at"], truth["z"] = now, float(p[ROW, 2])
                     truth["at_mission_s"] = runner.now()
                     if strike is None:
@@ -187,4 +188,49 @@ def test_a_mode_flicked_for_1_s_keeps_the_vehicle_in_the_mission(tmp_path):
     square = next(s for s in summary["stages"] if s["name"] == "square")
     assert square["completed"] and square["final_rms_m"] < 0.5, summary["stages"]
     assert summary["left_on_their_own"] == {} and summary["result"] == "ok", said[-2000:]
+    assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_motor_failure_while_landing_is_a_crash_not_a_landing(tmp_path):
+    """Vehicle 3's motor 1 stops 2 s into the land stage (about 8 m up): it falls and its
+    crash check disarms it on the ground. Disarmed on the ground is what landed looks like;
+    the ground station tells them apart by the fall (faster than FALL_SPEED_M_S) and the
+    crash text, names it in left_on_their_own, and counts the mission a loss. Before,
+    the summary said "ok", 5 of 5 landed (chaos seed 4)."""
+    path = tmp_path / "landing.toml"
+    path.write_text(MISSION.format(hold=3.0))
+
+    def motor_fails(sim) -> None:
+        fault = faults.Fault(1, "motor", (ROW + 1,), sim.world.time_s, None, motor=1)
+        faults.Faults([fault], sim.fleet)
+
+    summary, said, truth = run_virtual(
+        fly_disarming(path, motor_fails, stage="land", after_s=2.0), timeout=400.0
+    )
+    assert truth["z"] > 5.0, truth  # falling from well above any landing's last metre
+    assert all(s["completed"] for s in summary["stages"]), summary["stages"]
+    assert summary["result"] == COMPLETED_WITH_LOSSES, summary["result"]
+    assert list(summary["left_on_their_own"]) == ["3"], summary["left_on_their_own"]
+    entry = summary["left_on_their_own"]["3"]
+    assert entry["why"].startswith("fell while coming down (seen at "), entry
+    assert "its crash check said so" in entry["why"]
+    speed = float(entry["why"].split("seen at ")[1].split(" m/s")[0])
+    assert speed > FALL_SPEED_M_S
+    assert 0.0 < entry["where_enu_m"][2] < truth["z"]
+    assert "crashed, not landed: vehicle 3" in said
+    assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()
+    assert truth["min_m"] >= 2.0, truth
+
+
+@pytest.mark.slow  # a mission in virtual time, a few seconds of CPU
+def test_a_clean_landing_is_not_taken_for_a_fall(tmp_path):
+    """The same mission with no fault: every descent is slower than FALL_SPEED_M_S, and the
+    result is ok."""
+    path = tmp_path / "clean.toml"
+    path.write_text(MISSION.format(hold=3.0))
+    summary, said, truth = run_virtual(
+        fly_disarming(path, lambda sim: None, stage="land", after_s=2.0), timeout=400.0
+    )
+    assert summary["result"] == "ok" and summary["left_on_their_own"] == {}, said[-2000:]
     assert summary["landed"] == 5 and (truth["final_z"] < 0.3).all()
