@@ -20,3 +20,44 @@ settings.register_profile("ci", derandomize=True, deadline=None)
 if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
     settings.load_profile("ci")
 
+
+
+# The suite runs in two pytest-xdist workers a file at a time (pyproject: --dist loadfile
+# --no-loadscope-reorder), handed out in collection order. xdist's own order (files with
+# the most tests first) leaves the files of one or two long flights to the end (the
+# 57600-baud serial flight, 95 s, was among the last), one worker flying them while the
+# other idles. The long files first, so the two workers finish together; the 260-vehicle
+# flight (both cores) first of all, so it never flies beside the CPU-bound tune fits.
+# Seconds per file in one run of the whole suite at -n 2 (--durations=0).
+LONGEST_FIRST = (
+    "test_fly_networks.py",
+    "test_fly_serial.py",
+    "test_tune.py",
+    "test_fly_field.py",
+    "test_sitl_flight.py",
+    "test_tui_fast.py",
+    "test_fly.py",
+    "test_fly_field_link.py",
+    "test_fly_regained.py",
+    "test_fly_faults.py",
+    "test_fly_disarmed.py",
+    "test_tui_view.py",
+    "test_fly_forward.py",
+    "test_tui_sitl.py",
+    "test_fly_signed.py",
+    "test_sitl_vehicle.py",
+    "test_fly_px4_slow.py",
+    "test_fly_on.py",
+    "test_sitl_px4_mavsdk.py",
+    "test_log_size.py",
+    "test_sitl_px4.py",
+    "test_link_gcs.py",
+    "test_sitl_mavsdk.py",
+    "test_link_signing.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """The files of LONGEST_FIRST first, in its order; the rest after, as collected."""
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))

@@ -26,6 +26,7 @@ layout = "grid"
 spread = 12.0
 seed = 2
 base_port = {port}
+speedup = 3.0  # mission time follows the simulator's; what the outside station sees is x3
 [control]
 T = 0.1
 k_v = 0.3
@@ -132,9 +133,10 @@ def test_an_outside_ground_station_watches_and_lands_vehicle_4_only(tmp_path):
     out = proc.stdout + proc.stderr
     assert proc.returncode == 0, out[-3000:]
 
-    # every vehicle's telemetry reached the outside station at its rate (10 Hz, 1 Hz)
+    # every vehicle's telemetry reached the outside station at its rate (10 Hz, 1 Hz of
+    # simulated time: at x3 at least that per wall second even if the simulator fell behind)
     assert watcher.land_sent_at is not None, "the vehicles never all climbed above 4 m"
-    t0, t1 = watcher.land_sent_at - 4.0, watcher.land_sent_at
+    t0, t1 = watcher.land_sent_at - 2.0, watcher.land_sent_at  # 6 s of the flight at x3
     assert t0 > started
     for sysid in (1, 2, 3, 4):
         assert watcher.rate("GLOBAL_POSITION_INT", sysid, t0, t1) >= 8.0, sysid
