@@ -54,7 +54,7 @@ class Swarm:
     default: one per udpout/tcp connection, or whoever answers on a shared link."""
     min_vehicles: int | None = field(default=None, metadata={"min": 1})
     """The fewest vehicles the mission flies on with when some do not answer a command
-    (mode, arming, take-off); default: all of them."""
+    (mode, arming, take-off; default: all of them) or, when set, are lost in flight."""
     signing_key: str | None = None
     """MAVLink 2 signing key file (32 bytes, ``swarmgcs keygen``; relative to the mission
     file): every message sent is signed, and frames from the vehicles that are unsigned,

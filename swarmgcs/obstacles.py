@@ -4,16 +4,20 @@ others clear of it (issue 13). Pure functions over arrays; ENU metres, seconds.
 A vehicle whose link went silent is still somewhere: hovering at its last setpoint, drifting,
 or descending by its own failsafe (ArduPilot's GCS failsafe lands it where it is). The
 ground station keeps clear of a *keep-out*: a vertical capsule around the segment from its
-last known position straight down to the ground, of radius
+last known position, raised by how far it may have climbed, straight down to the ground, of
+radius
 
-    R = min(speed * min(age, coast), cap) + margin
+    R = min(horizontal speed * min(age, coast), cap) + margin,  raised by
+        min(climb rate * min(age, coast), cap)
 
-(``speed`` its last reported horizontal-and-vertical speed, ``age`` the time since its last
-report, ``coast`` how long an autopilot flies on at a target no longer renewed: ArduPilot's
-GUID_TIMEOUT, 3 s, then it brakes and holds or lands where it stopped), so the region grows
-as it may have moved and covers the column it may be descending through. Grown for ever
-instead (speed * age), a vehicle lost while still moving at 0.2 m/s covered 12 m after a
-minute, and the goals of the next formation with it (chaos seed 3's triangle timed out).
+(the speeds its last reported ones, ``age`` the time since its last report, ``coast`` how
+long an autopilot flies on at a target no longer renewed: ArduPilot's GUID_TIMEOUT, 3 s,
+then it brakes and holds or lands where it stopped), so the region grows as it may have
+moved and covers the column it may be descending through. Grown for ever instead
+(speed * age), a vehicle lost while still moving at 0.2 m/s covered 12 m after a minute,
+and the goals of the next formation with it (chaos seed 3's triangle timed out); grown by
+its whole speed in every direction, a vehicle lost in the climb covered the formation's
+places above it (a square of four timed out at RMS 1.06 m: tests/test_fly_lost.py).
 The paper's repulsive potential (eq. 16) then acts on the distance to
 the capsule's surface instead of to a point: zero beyond ``r_s``, at its largest on or
 inside the surface, pointing away from the nearest point of the column.
@@ -35,7 +39,8 @@ class KeepOut:
     """The keep-outs of K lost vehicles."""
 
     top: np.ndarray
-    """(K, 3) m ENU: each last known position (the column runs from it down to z = 0)."""
+    """(K, 3) m ENU: each last known position, raised by how far it may have climbed (the
+    column runs from it down to z = 0)."""
     radius: np.ndarray
     """(K,) m: the capsule's radius about that column."""
 
@@ -54,15 +59,20 @@ def keep_out(
     coast_s: float = np.inf,
 ) -> KeepOut:
     """The keep-outs of vehicles last seen at ``last_position`` (K, 3) moving at
-    ``last_velocity`` (K, 3) m/s, ``age`` (K,) s ago: radius
-    min(|v| min(age, coast_s), cap) + margin. Unknown velocities count as the cap (the
-    vehicle may be anywhere within it)."""
+    ``last_velocity`` (K, 3) m/s ENU, ``age`` (K,) s ago, for t = min(age, coast_s): radius
+    min(|v_horizontal| t, cap) + margin about the column from the last position, raised by
+    min(max(v_up, 0) t, cap), down to the ground (a descent stays inside the column).
+    Unknown velocities count as the cap (the vehicle may be anywhere within it)."""
     p = np.asarray(last_position, dtype=float).reshape(-1, 3)
     v = np.asarray(last_velocity, dtype=float).reshape(-1, 3)
     a = np.clip(np.nan_to_num(np.asarray(age, dtype=float), nan=0.0), 0.0, coast_s)
-    speed = np.sqrt((v * v).sum(axis=1))
-    grown = np.where(np.isfinite(speed), np.minimum(speed * a, cap_m), cap_m)
-    return KeepOut(p.copy(), grown + margin_m)
+    known = np.isfinite(v).all(axis=1)
+    horizontal = np.hypot(v[:, 0], v[:, 1])
+    grown = np.where(known, np.minimum(horizontal * a, cap_m), cap_m)
+    rise = np.where(known, np.minimum(np.maximum(v[:, 2], 0.0) * a, cap_m), cap_m)
+    top = p.copy()
+    top[:, 2] += rise
+    return KeepOut(top, grown + margin_m)
 
 
 def _nearest_on_column(p: np.ndarray, top: np.ndarray) -> np.ndarray:

@@ -742,9 +742,11 @@ class Runner:
         self.emit("takeoff", f"taking off to {stage.altitude:g} m")
         climb_start = self.now()  # settle counts the climb, not the command exchange
         pacer = self.clock.pacer(self.law.T)
+        climbing = self.in_mission()
         while True:
             started = time.perf_counter()
             await self._handle_requests()
+            climbing = self._lost_in_climb(climbing)
             z = self.positions()[:, 2]
             up = (np.abs(z - stage.altitude) < TAKEOFF_BAND_M) | ~self.in_mission()
             self._record_tick(self.positions(), None)
@@ -761,6 +763,29 @@ class Runner:
         await self._guided_after_climb()
         res.duration_s = self.now() - start
         return res
+
+    def _lost_in_climb(self, climbing: np.ndarray) -> np.ndarray:
+        """Vehicles lost while they climb (not taken out, not held) end the mission by
+        ``[safety] on_lost`` or ``[swarm] min_vehicles``; else the others climb on without
+        them (each lost one is told, sent LAND blind and kept clear of by _note_lost).
+        Returns who still climbs."""
+        now = self.in_mission()
+        gone_rows = climbing & ~now & ~self.degraded_mask()
+        gone_rows &= ~np.isin(np.asarray(self.sysids), list(self.landed_ids))
+        if not gone_rows.any():
+            return climbing
+        gone = [self.sysids[k] for k in np.flatnonzero(gone_rows).tolist()]
+        left = int(now.sum())
+        abort = self.rules.lost(gone, left, self.mission.swarm.min_vehicles)
+        if abort is not None:
+            raise MissionAbort(abort.reason, abort.how)
+        noun = "vehicle" if len(gone) == 1 else "vehicles"
+        self.emit(
+            "vehicles_dropped",
+            f"{noun} {compact_ids(gone)} lost in the climb; the other {left} climb on",
+            sysids=gone,
+        )
+        return climbing & ~gone_rows
 
     @staticmethod
     def _by_mode(res: FleetResult) -> dict[str, list[int]]:
@@ -1051,7 +1076,9 @@ class Runner:
                     left = members & ~active & ~self.degraded_mask()
                     taken = np.isin(ids, list(self.landed_ids))
                     gone = ids[left & ~taken].tolist()  # lost, not taken out on purpose
-                    abort = self.rules.lost(gone)
+                    abort = self.rules.lost(
+                        gone, int(active.sum()), self.mission.swarm.min_vehicles
+                    )
                     if abort is not None:
                         raise MissionAbort(abort.reason, abort.how)
                     out = ids[left & taken].tolist()
@@ -1371,12 +1398,17 @@ class Runner:
         return res
 
     async def _bring_down(self, how: str, timeout: float = 180.0) -> bool:
-        """Hold every airborne vehicle briefly, then land or RTL all; wait until disarmed."""
-        ids = [s for s in self.sysids if s not in self.landed_ids]
+        """Hold every airborne vehicle briefly, then land or RTL all; wait until disarmed.
+        Lost vehicles are told too, blind (their answer is not waited for: it would hold up
+        the descent's checks for the command's whole timeout)."""
+        lost = {s for s, gone in zip(self.sysids, self.lost_mask().tolist(), strict=True) if gone}
+        ids = [s for s in self.sysids if s not in self.landed_ids and s not in lost]
         self.hold_all()
         await self.sleep(HOLD_BEFORE_LAND_S)
         self.gcs.stop_setpoints(ids)
         fleet = self.gcs.fleet.land if how == "land" else self.gcs.fleet.rtl
+        if lost:
+            self._background(fleet(sorted(lost), check=False), blind=True)
         res = await fleet(ids, check=False)
         if res.failed:
             self.emit(

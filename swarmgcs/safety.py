@@ -263,11 +263,18 @@ class Rules:
             return Abort(f"two vehicles {sep_m:.2f} m apart", self.end)
         return None
 
-    def lost(self, gone: list[int]) -> Abort | None:
-        """Vehicles lost from the formation (not taken out on purpose): with ``on_lost``
-        other than continue the mission ends."""
-        if gone and self.on_lost is not OnLost.CONTINUE:
+    def lost(self, gone: list[int], left: int = 0, need: int | None = None) -> Abort | None:
+        """Vehicles lost in flight (not taken out on purpose), ``left`` still flown: with
+        ``on_lost`` other than continue the mission ends; so it does when fewer than
+        ``need`` are left (``[swarm] min_vehicles``, when the mission sets it)."""
+        if not gone:
+            return None
+        if self.on_lost is not OnLost.CONTINUE:
             return Abort(f"vehicles {gone} lost", End(self.on_lost.value))
+        if need is not None and left < need:
+            return Abort(
+                f"vehicles {gone} lost: {left} left, [swarm] min_vehicles is {need}", self.end
+            )
         return None
 
     def fly_on_without(self, left: int, need: int) -> str | None:

@@ -154,7 +154,10 @@ def test_on_reassignment_the_others_fly_on_to_their_goals_until_the_new_ones_arr
     seen: dict[str, object] = {}
 
     async def watch(runner, sim, sent):
-        while runner.status.ticks < 5:
+        # the first solve is in a real thread while the loop's clock is virtual: on a
+        # loaded machine its goals came after tick 5, and this watch died on None (one
+        # suite run and 1 of 2 runs of this file: vehicle 4 never silenced)
+        while runner.status.ticks < 5 or runner.status.goals is None:
             await asyncio.sleep(0.01)
         goals = runner.status.goals.copy()
         sim.link.silenced.add(lost_row)  # vehicle 4's radio goes quiet

@@ -54,9 +54,12 @@ ROW = 2  # vehicle 3
 AFTER_S = 6.0  # s into the square, while the square is still forming
 
 
-async def fly_disarming(path: Path, strike=None, stage: str = "square", after_s: float = AFTER_S):
+async def fly_disarming(
+    path: Path, strike=None, stage: str = "square", after_s: float = AFTER_S, above_m: float = 0.0
+):
     """Returns (summary, what the runner said, truth); ``strike(sim)`` ``after_s`` into
-    ``stage`` (default: vehicle 3 disarmed at once, as a crash or a reboot does)."""
+    ``stage``, once vehicle 3 is above ``above_m`` (default: vehicle 3 disarmed at once, as a
+    crash or a reboot does)."""
     m = mission_mod.load(path)
     sim = InProcessSitl.for_mission(m)
     truth: dict = {"min_m": math.inf, "at": None}
@@ -71,7 +74,8 @@ async def fly_disarming(path: Path, strike=None, stage: str = "square", after_s:
                 now, p = sim.world.time_s, sim.world.position_enu
                 if runner.status.stage == stage and square_at is None:
                     square_at = now
-                if square_at is not None and truth["at"] is None and now - square_at >= after_s:
+                due = square_at is not None and now - square_at >= after_s
+                if due and truth["at"] is None and p[ROW, 2] > above_m:
                     truth["at"], truth["z"] = now, float(p[ROW, 2])
                     truth["at_mission_s"] = runner.now()
                     if strike is None:

@@ -21,6 +21,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from inprocess import InProcessSitl, flying
+from test_fly_disarmed import MISSION as DISARMED_MISSION
+from test_fly_disarmed import ROW as DISARMED_ROW
+from test_fly_disarmed import fly_disarming
 from virtualtime import run_virtual
 
 from swarmgcs import fly, obstacles
@@ -98,3 +101,39 @@ def test_the_others_keep_clear_of_a_vehicle_lost_in_the_square():
     # its own failsafe landed it (the simulator's truth), under the place it was lost
     assert sim.world.position_enu[LOST_ROW, 2] < 0.1
     assert np.linalg.norm(sim.world.position_enu[LOST_ROW, :2] - truth["where"][:2]) < 1.0
+
+
+@pytest.mark.slow  # two missions of five in virtual time, a few seconds of CPU each
+@pytest.mark.parametrize("min_vehicles", [None, 5])
+def test_a_vehicle_lost_in_the_climb(tmp_path, min_vehicles):
+    """Vehicle 3's radio goes silent in the climb, 1.5 m up. Found lost, it is told, sent LAND
+    blind and kept clear of, and the other four climb on and fly the square; with
+    ``[swarm] min_vehicles = 5`` four are too few and the mission ends, every vehicle
+    brought down (the truth)."""
+    path = tmp_path / "climb.toml"
+    text = DISARMED_MISSION.format(hold=3.0)
+    if min_vehicles:
+        text = text.replace("[sitl]", f"[swarm]\nmin_vehicles = {min_vehicles}\n[sitl]", 1)
+    path.write_text(text)
+
+    def silence(sim) -> None:
+        sim.link.silenced.add(DISARMED_ROW)
+
+    summary, said, truth = run_virtual(
+        fly_disarming(path, silence, stage="takeoff", after_s=0.0, above_m=1.5), timeout=400.0
+    )
+    assert 1.5 < truth["z"] < 4.5, truth  # climbing to 5 m when it fell silent
+    assert "vehicle 3 lost: last heard at" in said and "LAND sent blind" in said, said[-2000:]
+    assert list(summary["lost"]) == ["3"]
+    if min_vehicles is None:
+        assert "vehicle 3 lost in the climb; the other 4 climb on" in said, said[-2000:]
+        assert all(s["completed"] for s in summary["stages"]), summary["stages"]
+        assert summary["result"] == "completed with losses"
+    else:
+        assert summary["result"] == "vehicles [3] lost: 4 left, [swarm] min_vehicles is 5"
+        assert fly.exit_code(summary) == 1
+    assert summary["landed"] == 4 and truth["min_m"] >= 2.0, truth
+    others = np.arange(5) != DISARMED_ROW
+    assert (truth["final_z"][others] < 0.3).all(), truth
+    if min_vehicles is None:  # the mission outlasts its descent: LAND, blind
+        assert truth["down_at"] - truth["at"] < 30.0 and truth["final_z"][DISARMED_ROW] < 0.3

@@ -17,7 +17,12 @@ def one(top=(0.0, 0.0, 30.0), v=(0.0, 0.0, 0.0), age=0.0, cap=10.0, margin=2.0):
 
 def test_the_keep_out_grows_with_speed_and_time_up_to_its_cap():
     assert one().radius[0] == pytest.approx(2.0)
-    assert one(v=(1.5, 0.0, -1.0), age=2.0).radius[0] == pytest.approx(2.0 + 2 * np.sqrt(3.25))
+    assert one(v=(1.5, 0.0, -1.0), age=2.0).radius[0] == pytest.approx(2.0 + 2 * 1.5)
+    # horizontally by the horizontal speed; a climb raises the column, a descent stays in it
+    climbing = one(top=(0.0, 0.0, 2.0), v=(0.3, 0.4, 1.5), age=2.0)
+    assert climbing.radius[0] == pytest.approx(2.0 + 2 * 0.5)
+    np.testing.assert_allclose(climbing.top[0], [0.0, 0.0, 2.0 + 2 * 1.5])
+    np.testing.assert_allclose(one(v=(1.5, 0.0, -1.0), age=2.0).top[0], [0.0, 0.0, 30.0])
     assert one(v=(5.0, 0.0, 0.0), age=60.0).radius[0] == pytest.approx(12.0)
     assert one(v=(np.nan, np.nan, np.nan), age=1.0).radius[0] == pytest.approx(12.0)
 

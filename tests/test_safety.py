@@ -91,6 +91,15 @@ def test_lost_vehicles_end_the_mission_only_when_on_lost_says_so():
     assert abort == Abort("vehicles [3, 4] lost", End.RTL) and abort.how == "rtl"
 
 
+def test_lost_vehicles_end_the_mission_when_fewer_than_min_vehicles_are_left():
+    r = rules(on_lost="continue", end="rtl")
+    assert r.lost([3], left=19, need=19) is None
+    assert r.lost([3], left=19) is None  # no [swarm] min_vehicles: on_lost alone decides
+    abort = r.lost([3, 4], left=18, need=19)
+    assert abort == Abort("vehicles [3, 4] lost: 18 left, [swarm] min_vehicles is 19", End.RTL)
+    assert r.lost([], left=0, need=19) is None
+
+
 def test_flying_on_without_vehicles_by_min_vehicles_and_on_lost():
     assert rules().fly_on_without(left=3, need=3) is None
     assert rules().fly_on_without(left=2, need=3) == "2 would be left, [swarm] min_vehicles is 3"
