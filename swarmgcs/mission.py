@@ -391,6 +391,10 @@ class Safety:
     lost_keepout_s: float = field(default=120.0, metadata={"min": 0.0})
     """s: how long after it was last heard a lost vehicle is kept clear of (0: never); by
     then a failsafe has landed it."""
+    battery_takeoff_pct: float = field(default=30.0, metadata={"min": 0.0, "max": 100.0})
+    """%: a vehicle whose reported battery (SYS_STATUS) is under this before arming is not
+    taken off: named with its charge and left out while ``[swarm] min_vehicles`` remain
+    (0: never; unknown charge: flown, its autopilot's own arming check decides)."""
     battery_land_pct: float = field(default=15.0, metadata={"min": 0.0, "max": 100.0})
     """%: a vehicle in the mission whose reported battery (SYS_STATUS) falls below this is
     taken out and landed (or RTL, ``battery_action``) while the others fly on (0: never)."""

@@ -121,6 +121,10 @@ class _Solving:
     """status.ticks when it was asked."""
 
 
+class LowBatteryError(Exception):
+    """A vehicle with too little battery to take off (its charge and the threshold)."""
+
+
 class MissionAbort(Exception):  # noqa: N818 - an outcome, not an error
     """The mission stops early; ``how`` is "land" or "rtl"."""
 
@@ -722,7 +726,7 @@ class Runner:
         res = StageResult(stage.name, stage.kind)
         start = self.now()
         fleet = self.gcs.fleet
-        ids = list(self.sysids)
+        ids = await self._fly_on_without(self._battery_for_takeoff(), "the battery check")
         await self._set_gcs_failsafe(ids)
         modes = await fleet.set_takeoff_mode(ids, check=False)
         by_mode = self._by_mode(modes)
@@ -763,6 +767,15 @@ class Runner:
         await self._guided_after_climb()
         res.duration_s = self.now() - start
         return res
+
+    def _battery_for_takeoff(self) -> FleetResult:
+        """Every vehicle, those with too little battery to take off (``[safety]
+        battery_takeoff_pct``, by their SYS_STATUS) as failed with their charge."""
+        t = self.gcs.table
+        low = self.rules.takeoff_battery(np.asarray(t.battery_remaining[self.rows]))
+        errors = {self.sysids[k]: LowBatteryError(why) for k, why in low.items()}
+        ok = {s: None for s in self.sysids if s not in errors}
+        return FleetResult("battery check", ok, errors)
 
     def _lost_in_climb(self, climbing: np.ndarray) -> np.ndarray:
         """Vehicles lost while they climb (not taken out, not held) end the mission by

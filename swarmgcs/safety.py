@@ -240,6 +240,7 @@ class Rules:
     battery_land_pct: float
     battery_action: BatteryAction
     fence: Fence
+    battery_takeoff_pct: float = 0.0
 
     @classmethod
     def of(cls, safety: Any) -> Rules:
@@ -254,6 +255,7 @@ class Rules:
             battery_land_pct=float(safety.battery_land_pct),
             battery_action=BatteryAction(safety.battery_action),
             fence=Fence(float(safety.geofence_radius), float(safety.geofence_max_altitude)),
+            battery_takeoff_pct=float(safety.battery_takeoff_pct),
         )
 
     def separation(self, sep_m: float, *, descending: bool = False) -> Abort | None:
@@ -319,6 +321,19 @@ class Rules:
             disarmed &= np.asarray(was_armed, dtype=bool)
         gone = member & (disarmed | away)
         return tuple(np.flatnonzero(gone).tolist())
+
+    def takeoff_battery(self, percent: np.ndarray) -> dict[int, str]:
+        """Row -> why, for each vehicle whose reported battery ``percent`` (N,) is under
+        ``battery_takeoff_pct`` before arming (0: never; NaN, not reported: flown)."""
+        if self.battery_takeoff_pct <= 0:
+            return {}
+        pct = np.asarray(percent, dtype=float)
+        with np.errstate(invalid="ignore"):
+            low = np.flatnonzero(pct < self.battery_takeoff_pct).tolist()
+        return {
+            k: f"battery {pct[k]:.0f} % (under {self.battery_takeoff_pct:g} % to take off)"
+            for k in low
+        }
 
     def battery(self, percent: np.ndarray, in_mission: np.ndarray) -> LandSome | None:
         """Vehicles in the mission whose reported battery ``percent`` (N,) is under

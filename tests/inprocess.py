@@ -155,3 +155,14 @@ async def flying(sim: InProcessSitl, gcs: GroundStation) -> AsyncIterator[InProc
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+def airborne_min_distance(p: np.ndarray, above_m: float = 1.0) -> float:
+    """m: the closest two of the vehicles at ``p`` (N, 3, ENU, the simulator's truth) that
+    are higher than ``above_m`` (inf with fewer than two up)."""
+    up = np.flatnonzero(p[:, 2] > above_m)
+    if up.size < 2:
+        return float("inf")
+    d = np.linalg.norm(p[up, None] - p[None, up], axis=2)
+    d[np.diag_indices_from(d)] = np.inf
+    return float(d.min())

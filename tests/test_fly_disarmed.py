@@ -12,9 +12,8 @@ import io
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-from inprocess import InProcessSitl, flying
+from inprocess import InProcessSitl, airborne_min_distance, flying
 from virtualtime import run_virtual
 
 from sitl import faults
@@ -84,11 +83,7 @@ async def fly_disarming(
                         strike(sim)
                 if truth["at"] is not None and "down_at" not in truth and p[ROW, 2] < 0.3:
                     truth["down_at"] = now
-                up = np.flatnonzero(p[:, 2] > 1.0)
-                if up.size >= 2:
-                    d = np.linalg.norm(p[up, None] - p[None, up], axis=2)
-                    d[np.diag_indices_from(d)] = np.inf
-                    truth["min_m"] = min(truth["min_m"], float(d.min()))
+                truth["min_m"] = min(truth["min_m"], airborne_min_distance(p))
 
         watcher = asyncio.ensure_future(watch())
         try:

@@ -50,10 +50,20 @@ REFUSER = 2
 """Vehicle index (system id 3) whose battery is below its arming voltage, for good."""
 
 
-async def fly(path: Path) -> tuple[dict, str, InProcessSitl]:
+def refuses_to_arm(sim: InProcessSitl) -> None:
+    assert sim.fleet.set_param(REFUSER, "BATT_ARM_VOLT", 14.0)  # its battery gives 12.6 V
+
+
+def nearly_empty(sim: InProcessSitl) -> None:
+    """Vehicle 3's battery at 20 %: its autopilot would arm it (no arming voltage set)."""
+    vs = sim.fleet.states
+    vs.battery_used_mah[REFUSER] = 0.8 * vs.params["BATT_CAPACITY"][REFUSER]
+
+
+async def fly(path: Path, prepare=refuses_to_arm) -> tuple[dict, str, InProcessSitl]:
     m = mission_mod.load(path)
     sim = InProcessSitl.for_mission(m)
-    assert sim.fleet.set_param(REFUSER, "BATT_ARM_VOLT", 14.0)  # its battery gives 12.6 V
+    prepare(sim)
     async with GroundStation(origin=m.sitl.home) as gcs, flying(sim, gcs):
         ids = await gcs.wait_ready(count=4, timeout=30.0, min_fix=3)
         out = io.StringIO()
@@ -185,3 +195,30 @@ def test_a_vehicle_that_disarms_itself_before_any_take_off_copy_arrives_is_armed
     assert [s["completed"] for s in summary["stages"]] == [True, True]
     assert summary["landed"] == 3
     assert not summary.get("dropped"), summary.get("dropped")
+
+
+@pytest.mark.slow  # a whole mission in virtual time (15-35 s of CPU)
+def test_a_vehicle_with_too_little_battery_is_not_taken_off(tmp_path):
+    """Vehicle 3 at 20 %, under [safety] battery_takeoff_pct (30 %): named with its charge
+    and left on the ground, disarmed; the other three fly the mission."""
+    summary, said, sim = run_virtual(
+        fly(write(tmp_path, "min_vehicles = 3"), nearly_empty), timeout=300
+    )
+    assert summary["result"] == "ok", said[-3000:]
+    assert [s["completed"] for s in summary["stages"]] == [True, True, True]
+    assert list(summary["dropped"]) == ["3"]
+    assert summary["dropped"]["3"] == "battery 20 % (under 30 % to take off)"
+    assert "the battery check failed: vehicle 3: battery 20 %" in said
+    assert "flying on with the other 3 (at least 3 needed)" in said
+    z = sim.world.position_enu[:, 2]
+    assert summary["landed"] == 4 and not sim.fleet.armed.any() and (z < 0.05).all()
+    assert "] 3 vehicles armed" in said  # vehicle 3 was never asked to arm
+
+
+@pytest.mark.slow  # nothing flies: a few seconds of CPU
+def test_by_default_too_little_battery_on_one_ends_the_mission_before_arming(tmp_path):
+    summary, said, sim = run_virtual(fly(write(tmp_path, ""), nearly_empty), timeout=300)
+    assert "battery check" in summary["result"], summary["result"]
+    assert "[swarm] min_vehicles is 4: the mission ends" in said
+    assert "vehicles armed" not in said and "vehicles in GUIDED" not in said  # nothing asked
+    assert not sim.fleet.armed.any() and (sim.world.position_enu[:, 2] < 0.05).all()

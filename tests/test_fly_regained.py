@@ -16,9 +16,8 @@ import io
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-from inprocess import InProcessSitl, flying
+from inprocess import InProcessSitl, airborne_min_distance, flying
 from virtualtime import run_virtual
 
 from swarmgcs import fly
@@ -84,11 +83,7 @@ async def fly_regaining(path: Path, back_after_s: float = SILENT_FOR_S):
                 if silent is not None and back is None and now - silent >= back_after_s:
                     sim.link.silenced.discard(ROW)
                     truth["back_at"], truth["z_back"] = now, float(p[ROW, 2])
-                up = np.flatnonzero(p[:, 2] > 1.0)
-                if up.size >= 2:
-                    d = np.linalg.norm(p[up, None] - p[None, up], axis=2)
-                    d[np.diag_indices_from(d)] = np.inf
-                    truth["min_m"] = min(truth["min_m"], float(d.min()))
+                truth["min_m"] = min(truth["min_m"], airborne_min_distance(p))
 
         watcher = asyncio.ensure_future(watch())
         try:

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from inprocess import InProcessSitl, flying
+from inprocess import InProcessSitl, airborne_min_distance, flying
 from virtualtime import run_virtual
 
 from swarmgcs import mission as mission_mod
@@ -54,11 +54,7 @@ async def fly_stalled(seed: int, p: float, lo: float, hi: float):
             while True:
                 await asyncio.sleep(0.05)
                 q = sim.world.position_enu
-                up = np.flatnonzero(q[:, 2] > 1.0)
-                if up.size >= 2:
-                    d = np.linalg.norm(q[up, None] - q[None, up], axis=2)
-                    d[np.diag_indices_from(d)] = np.inf
-                    truth["min_m"] = min(truth["min_m"], float(d.min()))
+                truth["min_m"] = min(truth["min_m"], airborne_min_distance(q))
 
         watcher = asyncio.ensure_future(watch())
         try:
