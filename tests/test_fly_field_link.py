@@ -22,8 +22,12 @@ MISSION = ROOT / "missions" / "square_triangle.toml"
 
 
 def fly_with(
-    tmp_path: Path, extra: str, speedup: str = "6"
+    tmp_path: Path, extra: str, speedup: str = "3"
 ) -> tuple[subprocess.CompletedProcess, Path]:
+    """At x3 (x6 until this stop: in a clean-clone CI run beside the other worker's
+    CPU-bound tests the ground station fell seconds behind the simulator, its heartbeats
+    stopped reaching the vehicles (GCS Failsafe) and the 30 % flight ended before take-off;
+    the glitch flight's rejoin came 1.2 s after its late 'held' event)."""
     text = MISSION.read_text().replace("[control]", extra + "\n[control]", 1)
     path = tmp_path / "field.toml"
     path.write_text(text)
