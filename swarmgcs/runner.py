@@ -987,15 +987,14 @@ class Runner:
         """Each family's failsafe parameters on the vehicles of that family: the GCS
         failsafe (ArduPilot FS_GCS_ENABLE; PX4 NAV_DLL_ACT after COM_DL_LOSS_T, without
         COM_FAIL_ACT_T's Hold first), so a killed ground station lands them (or brings them
-        home), a hold when the setpoints stop (PX4 COM_OBL_RC_ACT), and a stop when they
-        stall (ArduPilot GUID_TIMEOUT, a few periods T). A vehicle that only
+        home), and a hold when the setpoints stop (PX4 COM_OBL_RC_ACT). A vehicle that only
         shares a family's conventions (a generic autopilot) is left as it is. What each
         vehicle echoed back is kept (``failsafe_params``) for the summary."""
-        what, T = self.mission.safety.gcs_failsafe, self.law.T
+        what = self.mission.safety.gcs_failsafe
         by_family: dict[AutopilotFamily, list[int]] = {}
         for s in ids:
             family = self.gcs.family(s)
-            if self.gcs.autopilot(s) is family.autopilot and family.failsafe_params(what, T):
+            if self.gcs.autopilot(s) is family.autopilot and family.failsafe_params(what):
                 by_family.setdefault(family, []).append(s)
         if not by_family:
             return
@@ -1005,7 +1004,7 @@ class Runner:
             if family.gcs_sysid_params and family.gcs_failsafe_params(what):
                 await self._check_gcs_sysid(members, family.gcs_sysid_params)
             ok = set(members)
-            params = family.failsafe_params(what, T)
+            params = family.failsafe_params(what)
             for name, value in params.items():
                 res = await self.gcs.fleet.set_param(name, value, members, check=False)
                 if res.failed:

@@ -106,8 +106,7 @@ def test_each_family_holds_its_own_failsafe(mixed_flight):
     assert (p["COM_OBL_RC_ACT"][px4] == 5).all()
     assert (p["NAV_DLL_ACT"][ap] == 0).all()  # the ArduPilot vehicles were not sent PX4's
     held = summary["failsafe_params"]
-    want_ap = pytest.approx({"FS_GCS_ENABLE": 5, "GUID_TIMEOUT": 0.3})  # float32 echoed
-    assert all(held[str(s)] == want_ap for s in range(1, 11)), held
+    assert all(held[str(s)] == {"FS_GCS_ENABLE": 5} for s in range(1, 11))
     want = {"COM_OBL_RC_ACT": 5, "COM_DL_LOSS_T": 5, "COM_FAIL_ACT_T": 0.0, "NAV_DLL_ACT": 3}
     assert all(held[str(s)] == want for s in range(11, 21))
     assert "GCS failsafe: 20 vehicles land if this ground station falls silent" in said

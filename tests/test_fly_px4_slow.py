@@ -70,8 +70,7 @@ def test_the_simulator_flew_ten_of_each_and_holds_each_familys_failsafe(mixed_fl
         for i in range(20)
     }
     for v in AP_IDS:
-        # the GCS failsafe, and the stop when setpoints stall (3 periods; float32 kept)
-        assert kept[v] == pytest.approx({"FS_GCS_ENABLE": 5.0, "GUID_TIMEOUT": 0.3}), kept[v]
+        assert kept[v] == {"FS_GCS_ENABLE": 5.0}, (v, kept[v])
     for v in PX4_IDS:
         assert kept[v] == {
             "COM_OBL_RC_ACT": 5.0,

@@ -59,10 +59,6 @@ class CopterMode(Enum):
 
 _BY_NUMBER = {m.value: m for m in CopterMode}
 
-STALL_PERIODS = 3.0
-"""Setpoint periods a vehicle flies on at its last setpoint's velocity before it stops:
-one or two lost setpoints (a lossy radio) change nothing, a stall stops it."""
-
 
 class ArduPilot(AutopilotFamily):
     autopilot = Autopilot.ARDUPILOT
@@ -81,15 +77,6 @@ class ArduPilot(AutopilotFamily):
         "rtl": {"FS_GCS_ENABLE": 1},
     }
     """FS_GCS_ENABLE 5: land; 1: RTL (ArduCopter's GCS failsafe actions)."""
-
-    def stall_params(self, period_s: float) -> Mapping[str, float]:
-        """GUID_TIMEOUT: STALL_PERIODS setpoint periods (within ArduCopter's 0.1-5 s). A
-        position+velocity target not renewed flies on at its velocity until GUID_TIMEOUT
-        (3 s by default) stops it. A ground station that stalls lets every vehicle coast
-        that long toward its neighbours: the paper's mission with 30 % of its ticks
-        followed by a 0.5-2 s stall came truly 1.62 m apart at the default, and no
-        closer than 3.10 m at 0.3 s (python3 bench/stalled_gcs.py)."""
-        return {"GUID_TIMEOUT": round(min(max(STALL_PERIODS * period_s, 0.1), 5.0), 2)}
 
     def decode_mode(self, custom_mode: int) -> CopterMode | None:
         return _BY_NUMBER.get(custom_mode)

@@ -147,16 +147,7 @@ class AutopilotFamily:
         "rtl") when it stops hearing the ground station; empty when there are none."""
         return self.gcs_failsafe_actions.get(policy, {})
 
-    def stall_params(self, period_s: float) -> Mapping[str, float]:
-        """The parameters that stop a vehicle flying on at its last setpoint's velocity when
-        the setpoints, one every ``period_s``, stall (a ground station that cannot keep
-        its tick, a burst of loss); empty when the family does not fly on (PX4 holds a
-        position target, its velocity only a feed-forward)."""
-        return {}
-
-    def failsafe_params(self, policy: str, period_s: float | None = None) -> Mapping[str, float]:
+    def failsafe_params(self, policy: str) -> Mapping[str, float]:
         """Every parameter the ground station sets before arming, in order: the setpoint-loss
-        hold, then the GCS failsafe for ``policy`` (none of it for "keep" but the hold),
-        then, given the setpoints' period, the stall stop."""
-        stall = self.stall_params(period_s) if period_s is not None else {}
-        return {**self.setpoint_loss_params, **self.gcs_failsafe_params(policy), **stall}
+        hold, then the GCS failsafe for ``policy`` (none of it for "keep" but the hold)."""
+        return {**self.setpoint_loss_params, **self.gcs_failsafe_params(policy)}
