@@ -452,6 +452,14 @@ def build_parser() -> argparse.ArgumentParser:
         "(i from 0) and load them at start, as ArduPilot SITL's eeprom.bin",
     )
     p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="a parameter default of every vehicle that has it, set at boot before the "
+        "--state-dir values (repeatable; as ArduPilot SITL's --defaults file)",
+    )
+    p.add_argument(
         "--airframe",
         default="f450",
         metavar="NAME|PATH",
@@ -619,6 +627,7 @@ def build(args: argparse.Namespace) -> Sim:
     world = World(frame, positions, north, rng=rng, gps=GpsNoise() if args.gps_noise else None)
     ltp = LocalTangentPlane(*args.home)
     fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time(), autopilots=autopilots)
+    apply_param_defaults(fleet, args.param)
     if store is not None:
         _restore(fleet, store, saved)
     for i, key in enumerate(keys):
@@ -784,6 +793,28 @@ def boot_sysids(
         v = values.get(PX4_SYSID_PARAM if kind == PX4 else SYSID_PARAM)
         out.append(round(v) if v is not None and valid(round(v)) else d)
     return out
+
+
+def apply_param_defaults(fleet: Fleet, specs: list[str]) -> None:
+    """--param NAME=VALUE on every vehicle that has NAME (PARAM_SET's rules: integers
+    rounded, the range checked); UsageError for a malformed spec, a name no vehicle has,
+    or a value a vehicle refuses."""
+    for spec in specs:
+        name, eq, text = spec.partition("=")
+        try:
+            value = float(text) if eq and name else math.nan
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value):
+            raise UsageError(f"--param {spec}: expected NAME=VALUE with a finite number")
+        known = [i for i in range(fleet.n) if fleet.has_param(i, name)]
+        if not known:
+            raise UsageError(f"--param {spec}: no vehicle has a parameter {name}")
+        for i in known:
+            if not fleet.set_param(i, name, value):
+                raise UsageError(
+                    f"--param {spec}: vehicle {i + 1} refuses {value:g} (out of range)"
+                )
 
 
 def _restore(fleet: Fleet, store: ParamStore, saved: list[dict[str, float]]) -> None:

@@ -711,6 +711,11 @@ class Px4:
             self.fleet.on_param_set(i, p.name, float(self.states.params[p.name][i]))
         self._send_param(i, k)
 
+    @staticmethod
+    def has_param(name: str) -> bool:
+        """A PX4 vehicle has parameter ``name``."""
+        return name in PX4_INDEX
+
     def set_param(self, i: int, name: str, value: float) -> bool:
         """Set PX4 parameter ``name`` of vehicle i (integers rounded, range checked, its
         ArduPilot twin underneath set too); False, nothing changed, if unknown or refused."""

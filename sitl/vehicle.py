@@ -840,6 +840,12 @@ class Fleet:
             self._apply_cascade_params(i)
         return True
 
+    def has_param(self, i: int, name: str) -> bool:
+        """Vehicle i answers to parameter ``name`` (its personality's table, or an alias)."""
+        if self._px4_row[i]:
+            return self.px4.has_param(name)
+        return name in PARAM_LOOKUP
+
     def set_underneath(self, i: int, name: str, value: float) -> None:
         """Set ArduPilot parameter column ``name`` of vehicle i without a range check (a
         personality's twin of its own parameter), applied to the cascade if it is a gain."""

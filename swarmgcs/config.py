@@ -146,6 +146,19 @@ def _convert(doc: Document, dotted: str, hint: Any, value: Any, meta: dict[str, 
             _convert(doc, f"{dotted}[{i}]", a, v, {})
             for i, (a, v) in enumerate(zip(args, value, strict=True))
         )
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise doc.error(dotted, f"must be a table, not {_describe(value)}")
+        key_hint, item = args
+        pattern = meta.get("key_pattern")
+        out = {}
+        for k, v in value.items():
+            if pattern is not None and not re.fullmatch(pattern, k):
+                raise doc.error(f"{dotted}.{k}", meta.get("key_problem", "is not a valid key"))
+            out[_convert(doc, f"{dotted}.{k}", key_hint, k, {})] = _convert(
+                doc, f"{dotted}.{k}", item, v, {}
+            )
+        return out
     if dataclasses.is_dataclass(hint):
         if not isinstance(value, dict):
             raise doc.error(dotted, f"must be a table, not {_describe(value)}")

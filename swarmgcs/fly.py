@@ -156,6 +156,8 @@ class EmbeddedSitl:
             *s.link.argv(),
             *s.autopilot_argv(),
         ]
+        for name, value in s.params.items():
+            self.argv += ["--param", f"{name}={value:g}"]
         for g in s.glitch:
             self.argv += ["--gps-glitch", g.spec()]
         if s.gps_wander > 0:

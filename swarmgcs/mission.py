@@ -272,6 +272,17 @@ class Sitl:
     """m: std of the slow wander of the reported position (an EKF's error; 0: none)."""
     airframe: str = "f450"
     """Airframe name (sitl/airframes) or path to an airframe TOML file."""
+    params: dict[str, float] = field(
+        default_factory=dict,
+        metadata={
+            "key_pattern": r"[A-Z][A-Z0-9_]{0,15}",
+            "key_problem": "is not a parameter name (capitals, digits and _, at most 16)",
+        },
+    )
+    """Parameter defaults of every simulated vehicle that has the parameter, e.g.
+    ``params = { LAND_SPEED = 150 }`` (`python -m sitl --param NAME=VALUE`): set at boot,
+    before the values a --state-dir saved; the simulator refuses a name no vehicle has or a
+    value out of its range."""
     base_port: int = field(default=14541, metadata={"min": 1024, "max": 65000})
     """UDP port of vehicle 1; vehicle i listens on base_port + i - 1."""
     autopilot: str = field(default="ardupilot", metadata={"choices": AUTOPILOTS})

@@ -307,12 +307,15 @@ def linear_recurrence(ad: np.ndarray, x0: np.ndarray, drive: np.ndarray) -> np.n
     return y
 
 
-def fit_axis(w: Windows, *, delay: bool = True) -> AxisFit:
-    """Fit (wn, zeta[, tau]) to the windows: least squares (``optimize.least_squares``) on
-    position (m) and velocity (m/s times VELOCITY_WEIGHT_S) residuals, for a delay found by
-    a bounded scalar search (``optimize.minimize_scalar``) around it (the residual is not
-    smooth in tau at the resolution of the input, so least squares alone would not move it).
-    The residual reported is the position's RMS."""
+def fit_axis(w: Windows) -> tuple[AxisFit, AxisFit]:
+    """Fit (wn, zeta) with no delay, and (wn, zeta, tau) with the best delay, to the
+    windows: (without, with the delay; the same fit if no delay lowers the cost). Least
+    squares (``optimize.least_squares``) on position (m) and velocity (m/s times
+    VELOCITY_WEIGHT_S) residuals, for a delay found by a bounded scalar search
+    (``optimize.minimize_scalar``) around it (the residual is not smooth in tau at the
+    resolution of the input, so least squares alone would not move it). The residual
+    reported is the position's RMS. The no-delay fit is the search's first step, so both
+    come from one search (it was fitted twice until session 9: a sixteenth of the calls)."""
 
     def residuals(x: np.ndarray, tau: float) -> np.ndarray:
         p, v = simulate(x[0], x[1], tau, w)
@@ -331,23 +334,25 @@ def fit_axis(w: Windows, *, delay: bool = True) -> AxisFit:
         starts[:] = [best.x]  # warm start the next delay from this one
         return best
 
-    best = inner(0.0)
+    def axis_fit(res, tau: float) -> AxisFit:
+        wn, zeta = res.x
+        p, _ = simulate(wn, zeta, tau, w)
+        r = (p - w.p)[:, 1:]
+        return AxisFit(float(wn), float(zeta), tau, float(np.sqrt(np.mean(r * r))), r.size)
+
+    no_delay = inner(0.0)
+    without = axis_fit(no_delay, 0.0)
     starts[:] = list(STARTS)
-    tau = 0.0
-    if delay:
-        found = optimize.minimize_scalar(
-            lambda d: inner(d).cost,
-            bounds=(0.0, MAX_DELAY_S),
-            method="bounded",
-            options={"xatol": 0.005},
-        )
-        with_delay = inner(float(found.x))
-        if with_delay.cost < best.cost:
-            best, tau = with_delay, float(found.x)
-    wn, zeta = best.x
-    p, _ = simulate(wn, zeta, tau, w)
-    r = (p - w.p)[:, 1:]
-    return AxisFit(float(wn), float(zeta), tau, float(np.sqrt(np.mean(r * r))), r.size)
+    found = optimize.minimize_scalar(
+        lambda d: inner(d).cost,
+        bounds=(0.0, MAX_DELAY_S),
+        method="bounded",
+        options={"xatol": 0.005},
+    )
+    with_delay = inner(float(found.x))
+    if with_delay.cost < no_delay.cost:
+        return without, axis_fit(with_delay, float(found.x))
+    return without, without
 
 
 def fit_vehicle_axis(segments: list[Segment], axis: int) -> AxisFit | None:
@@ -361,8 +366,7 @@ def fit_vehicle_axis(segments: list[Segment], axis: int) -> AxisFit | None:
     w = windows(pieces) if pieces else None
     if w is None:
         return None
-    with_delay = fit_axis(w, delay=True)
-    without = fit_axis(w, delay=False)
+    without, with_delay = fit_axis(w)
     if with_delay.tau > 1e-3 and with_delay.residual_m < (1.0 - DELAY_GAIN) * without.residual_m:
         return with_delay
     return without

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sitl.cli import default_spread, layout_positions, system_ids
+from sitl.cli import apply_param_defaults, default_spread, layout_positions, system_ids
 from sitl.geodesy import LocalTangentPlane
 from sitl.params import load_airframe
 from sitl.server import Link, LinkStats, Server, _handle, _parser, parse_datagram
@@ -106,6 +106,7 @@ class InProcessSitl:
         min_separation: float = 3.0,
         seed: int = 0,
         airframe: str = "f450",
+        params: dict[str, float] | None = None,
     ) -> InProcessSitl:
         """As `python -m sitl --count ... --layout ... --seed ...` builds its world."""
         frame = load_airframe(airframe)
@@ -116,6 +117,7 @@ class InProcessSitl:
         north = np.full(count, np.pi / 2.0)
         world = World(frame, positions, north, rng=rng)
         fleet = Fleet(world, LocalTangentPlane(*home), system_ids(count), unix_epoch_s=time.time())
+        apply_param_defaults(fleet, [f"{k}={v:g}" for k, v in (params or {}).items()])
         link = MemoryLink(fleet)
         server = Server(fleet, link, tick_s=TICK_S)
         return cls(world, fleet, server, link)
@@ -126,6 +128,7 @@ class InProcessSitl:
         return cls.build(
             s.count, home=s.home, layout=s.layout, spread=s.spread,
             min_separation=s.min_separation, seed=s.seed, airframe=s.airframe,
+            params=s.params,
         )
 
     async def run(self) -> None:

@@ -33,6 +33,7 @@ from swarmgcs.runner import Runner
 MISSION = """
 name = "off-loop"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 4
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"

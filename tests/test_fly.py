@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from papers_mission import assert_papers_mission_passed
+from papers_mission import assert_papers_mission_passed, papers_mission_text
 
 from swarmgcs.flightlog import open_tlog, read_events, read_record
 
@@ -118,13 +118,15 @@ def test_a_bad_mission_exits_2_with_one_line_and_nothing_armed(tmp_path, old, ne
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_ctrl_c_in_the_square_lands_everyone_and_keeps_the_log(tmp_path):
+    mission = tmp_path / "paper.toml"
+    mission.write_text(papers_mission_text())
     proc = subprocess.Popen(
         [
             sys.executable,
             "-m",
             "swarmgcs",
             "fly",
-            str(MISSION),
+            str(mission),
             "--speedup",
             SPEEDUP,
             "--log-dir",
@@ -172,7 +174,7 @@ def test_an_internal_error_in_flight_still_lands_every_vehicle(tmp_path, monkeyp
     from swarmgcs.link.gcs import GroundStation
     from swarmgcs.runner import Runner
 
-    text = MISSION.read_text().replace("count = 20 ", "count = 4 ")
+    text = papers_mission_text().replace("count = 20 ", "count = 4 ")
     path = tmp_path / "small.toml"
     path.write_text(text)
     m = mission.load(path)
@@ -216,7 +218,7 @@ def test_ports_taken_after_they_were_found_free_move_the_embedded_sitl_on(tmp_pa
     assert not READY_LINE.match(taken)
     assert READY_LINE.match("sitl: ready on udp 127.0.0.1:14541-14544, Ctrl-C to stop")
     base = free_udp_block(4)
-    text = MISSION.read_text().replace("count = 20 ", "count = 4 ")
+    text = papers_mission_text().replace("count = 20 ", "count = 4 ")
     path = tmp_path / "small.toml"
     path.write_text(text.replace("[sitl]\n", f"[sitl]\nbase_port = {base}\n", 1))
     sitl = EmbeddedSitl(mission.load(path), 1.0)

@@ -25,6 +25,7 @@ from swarmgcs.runner import COMPLETED_WITH_LOSSES, FALL_SPEED_M_S, LEFT_GUIDED_S
 MISSION = """
 name = "disarmed"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 5
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"

@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 MISSION = """name = "fault-{name}"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 4
 layout = "grid"
 spread = 12.0
@@ -108,10 +109,12 @@ def test_a_radio_that_dies_in_the_square_ends_completed_with_losses(tmp_path):
 @pytest.mark.slow  # a flight on the embedded SITL at x4
 @pytest.mark.timeout(240)
 def test_a_draining_battery_is_landed_and_the_others_fly_on(tmp_path):
-    """Vehicle 3's battery drains 100 times too fast from 14 s: under [safety]
-    battery_land_pct (15 %) the ground station lands it and re-assigns the other three,
-    which complete the square; every vehicle is down at the end (exit 0)."""
-    faults = '[[sitl.fault]]\nkind = "battery"\nvehicles = [3]\nat = 14.0\ndrain = 100.0\n'
+    """Vehicle 3's battery drains 300 times too fast from 4 s (the square forms from 3 s):
+    under [safety] battery_land_pct (15 %) the ground station lands it in the square and
+    re-assigns the other three, which complete the square; every vehicle is down at the
+    end (exit 0). (Until this stop the drain began at 14 s, after the square had ended, and
+    the vehicle was taken out only during the landing's 20 s descent.)"""
+    faults = '[[sitl.fault]]\nkind = "battery"\nvehicles = [3]\nat = 4.0\ndrain = 300.0\n'
     path = write(tmp_path, "battery", faults)
     out = fly(path, tmp_path / "f")
     said = out.stdout + out.stderr
@@ -124,7 +127,8 @@ def test_a_draining_battery_is_landed_and_the_others_fly_on(tmp_path):
     assert 0.0 <= pct < 15.0
     square = next(s for s in summary["stages"] if s["name"] == "square")
     assert square["completed"] and square["final_rms_m"] < 0.5
-    assert "low battery, taken out of the mission: vehicle 3" in said
+    taken_out = said.index("low battery, taken out of the mission: vehicle 3")
+    assert said.index("stage 2/3: square") < taken_out < said.index("stage 3/3: land")
     assert true_min_separation(flight / "truth.csv").min_m >= 3.0
 
 

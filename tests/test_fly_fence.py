@@ -36,6 +36,7 @@ setpoints is what absorbs its tracking error)."""
 MISSION = f"""
 name = "fence"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 4
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"

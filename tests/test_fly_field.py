@@ -80,6 +80,7 @@ class Sitl:
         self.argv = [
             sys.executable, "-m", "sitl", "--count", str(count), "--base-port", str(base_port),
             "--home", ",".join(str(x) for x in HOME), "--layout", "grid", "--spread", "12",
+            "--param", "LAND_SPEED=150",  # land at 1.5 m/s (default 0.5): not what this tests
             *extra,
         ]
         self.proc: subprocess.Popen[str] | None = None

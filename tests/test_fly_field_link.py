@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from papers_mission import papers_mission_text
 
 from swarmgcs.flightlog import read_events
 from swarmgcs.truth import true_min_separation
@@ -18,7 +19,6 @@ from swarmgcs.truth import true_min_separation
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-MISSION = ROOT / "missions" / "square_triangle.toml"
 
 
 def fly_with(
@@ -28,7 +28,7 @@ def fly_with(
     CPU-bound tests the ground station fell seconds behind the simulator, its heartbeats
     stopped reaching the vehicles (GCS Failsafe) and the 30 % flight ended before take-off;
     the glitch flight's rejoin came 1.2 s after its late 'held' event)."""
-    text = MISSION.read_text().replace("[control]", extra + "\n[control]", 1)
+    text = papers_mission_text().replace("[control]", extra + "\n[control]", 1)
     path = tmp_path / "field.toml"
     path.write_text(text)
     log_dir = tmp_path / "flights"

@@ -21,6 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 MISSION = """name = "forward"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 4
 layout = "grid"
 spread = 12.0

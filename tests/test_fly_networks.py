@@ -22,6 +22,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 MISSION = """name = "networks"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = {count}
 layout = "random"
 spread = 100.0

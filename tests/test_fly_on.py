@@ -21,6 +21,7 @@ name = "fly-on"
 [swarm]
 {swarm}
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 4
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"
@@ -127,6 +128,7 @@ def test_fewer_vehicles_than_expected_fly_only_if_min_vehicles_allow(capsys):
 TAKEOFF_ONLY = """
 name = "takeoff-lost"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 3
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"

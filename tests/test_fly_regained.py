@@ -28,6 +28,7 @@ from swarmgcs.runner import Runner
 MISSION = """
 name = "regained"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = 5
 home = [47.397742, 8.545594, 488.0]
 layout = "grid"

@@ -48,6 +48,7 @@ class PtySitl:
             sys.executable, "-m", "sitl", "--count", "20", "--serial-pty", "--baud", str(BAUD),
             "--home", "47.397742,8.545594,488.0", "--layout", "random", "--spread", "40",
             "--min-separation", "3", "--seed", "1", "--truth-log", str(truth),
+            "--param", "LAND_SPEED=150",  # land at 1.5 m/s (default 0.5): 13 s less of x1
         ]  # fmt: skip
         self.lines: list[str] = []
         self.device = ""

@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
-from papers_mission import assert_papers_mission_passed
+from papers_mission import assert_papers_mission_passed, papers_mission_text
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mav
 from test_fly_field import HOME, Sitl, only_flight
@@ -28,7 +28,6 @@ from swarmgcs.truth import true_min_separation
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
-MISSION = ROOT / "missions" / "square_triangle.toml"
 
 
 def swarmgcs(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
@@ -56,7 +55,7 @@ def test_the_papers_mission_flies_signed_and_its_tlog_is_signed_frame_by_frame(t
     path, key = key_file(tmp_path)
     mission = tmp_path / "signed.toml"
     mission.write_text(
-        MISSION.read_text().replace("[swarm]\n", f'[swarm]\nsigning_key = "{path.name}"\n', 1)
+        papers_mission_text().replace("[swarm]\n", f'[swarm]\nsigning_key = "{path.name}"\n', 1)
     )
     out = swarmgcs("fly", str(mission), "--speedup", "4", "--log-dir", str(tmp_path / "f"),
                    "--no-report")  # fmt: skip

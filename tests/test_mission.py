@@ -47,6 +47,11 @@ def _line_of(path: Path, needle: str) -> int:
         ("T = 0.1 ", "T = -0.1 ", "control.T", "greater than 0"),
         ('kind = "land"', 'kind = "dance"', "stage[3].kind", "must be one of"),
         ("[safety]", "[safty]", "safty", "unknown key"),
+        ("[sitl]\n", "[sitl]\nparams = 150\n", "sitl.params", "must be a table"),
+        ("[sitl]\n", '[sitl]\nparams = { land_speed = 150 }\n', "sitl.params.land_speed",
+         "not a parameter name"),
+        ("[sitl]\n", '[sitl]\nparams = { LAND_SPEED = "fast" }\n', "sitl.params.LAND_SPEED",
+         "a number"),
     ],
 )
 def test_bad_mission_names_file_line_and_key(tmp_path, old, new, key, words):
@@ -54,7 +59,7 @@ def test_bad_mission_names_file_line_and_key(tmp_path, old, new, key, words):
     with pytest.raises(mission.MissionError) as err:
         mission.load(path)
     message = str(err.value)
-    line = _line_of(path, new.strip())
+    line = _line_of(path, new.strip().splitlines()[-1])
     assert message.startswith(f"{path}:{line}: key '{key}'"), message
     assert words in message
     assert "\n" not in message
@@ -167,3 +172,15 @@ def test_a_tight_radio_gets_only_the_streams_the_mission_reads():
     # the smallest T that fits, said to 10 ms and rounded up (it once said 0.31 s for
     # 0.305 s, just past the law's stability limit of 0.306 s at the paper's gains)
     assert need(t_fit) <= 0.8 * radio < need(t_fit - 0.01)
+
+
+def test_sitl_params_load_and_reach_the_simulator_command_line(tmp_path):
+    from swarmgcs.fly import EmbeddedSitl
+
+    path = _edit(tmp_path, "[sitl]\n", "[sitl]\nparams = { LAND_SPEED = 150, RTL_ALT = 1500.5 }\n")
+    m = mission.load(path)
+    assert m.sitl.params == {"LAND_SPEED": 150.0, "RTL_ALT": 1500.5}
+    argv = EmbeddedSitl(m, 1.0).argv
+    at = [i for i, a in enumerate(argv) if a == "--param"]
+    assert [argv[i + 1] for i in at] == ["LAND_SPEED=150", "RTL_ALT=1500.5"]
+    assert mission.load(EXAMPLE).sitl.params == {}

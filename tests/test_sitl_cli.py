@@ -424,6 +424,10 @@ def test_grid_layout_spacing(sitl_factory):
         (["--count", "2", "--tcp", "--gcs", "udpout:127.0.0.1:14550"], "--tcp and --gcs"),
         (["--count", "3", "--tcp", "--base-port", "65534"], "valid TCP ports"),
         (["--count", "1", "--state-dir", "/dev/null"], "state directory /dev/null"),
+        (["--count", "2", "--param", "LAND_SPEED"], "NAME=VALUE"),
+        (["--count", "2", "--param", "LAND_SPEED=fast"], "NAME=VALUE"),
+        (["--count", "2", "--param", "NO_SUCH=1"], "no vehicle has a parameter NO_SUCH"),
+        (["--count", "2", "--param", "LAND_SPEED=5000"], "vehicle 1 refuses 5000"),
     ],
 )
 @pytest.mark.timeout(30)
@@ -502,3 +506,18 @@ def test_swarmgcs_sitl_stopped_by_its_pid_stops_its_simulator(sig):
             s.bind(("127.0.0.1", base + i))
         finally:
             s.close()
+
+
+def test_param_defaults_reach_every_vehicle_as_param_set_would():
+    """--param NAME=VALUE: every vehicle takes it at boot, an integer parameter rounded;
+    a name only PX4 has is refused when no vehicle is PX4."""
+    from inprocess import InProcessSitl
+
+    from sitl.cli import UsageError, apply_param_defaults
+
+    sim = InProcessSitl.build(3, home=(47.0, 8.0, 400.0), params={"LAND_SPEED": 150})
+    assert list(sim.fleet.states.params["LAND_SPEED"]) == [150.0, 150.0, 150.0]
+    apply_param_defaults(sim.fleet, ["LAND_SPEED=120.4"])  # an integer: rounded
+    assert list(sim.fleet.states.params["LAND_SPEED"]) == [120.0, 120.0, 120.0]
+    with pytest.raises(UsageError, match="MPC_LAND_SPEED"):
+        apply_param_defaults(sim.fleet, ["MPC_LAND_SPEED=1.2"])  # no PX4 vehicle here

@@ -50,6 +50,7 @@ SIZE = (140, 44)
 HEADER = """
 name = "tui-{name}"
 [sitl]
+params.LAND_SPEED = 150  # land at 1.5 m/s (default 0.5): not what this tests
 count = {count}
 home = [47.397742, 8.545594, 488.0]
 layout = "random"

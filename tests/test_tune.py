@@ -238,7 +238,7 @@ def _fly(mission_path: Path, log_dir: Path) -> dict:
     return run_virtual(fly(), timeout=900.0)
 
 
-def _tune_quietly(log_dir: Path, mission_path: Path):
+def tune_quietly(log_dir: Path, mission_path: Path):
     """`swarmgcs tune` once: (exit code, stdout, stderr, tune.json or None)."""
     out, err = io.StringIO(), io.StringIO()
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
@@ -249,31 +249,6 @@ def _tune_quietly(log_dir: Path, mission_path: Path):
 
 def _triangle(summary: dict) -> dict:
     return next(s for s in summary["stages"] if s["name"] == "triangle")
-
-
-@pytest.fixture(scope="module")
-def paper_flight(tmp_path_factory):
-    log_dir = tmp_path_factory.mktemp("tune") / "flight"
-    assert _fly(MISSION, log_dir)["result"] == "ok"
-    return log_dir
-
-
-@pytest.fixture(scope="module")
-def tuned(paper_flight):
-    """`swarmgcs tune` on the flight, once: (exit code, stdout, stderr, tune.json)."""
-    return _tune_quietly(paper_flight, MISSION)
-
-
-@pytest.mark.slow
-def test_tune_a_flight_of_the_bundled_sitl(tuned):
-    code, out, err, result = tuned
-    assert code == 0, err
-    assert len(out.splitlines()) <= 40  # one screen
-    assert len(result["vehicles"]) == 20
-    med = result["fleet_median"]
-    for axis in ("x", "y", "z"):
-        assert med[axis]["residual_m"] < 0.05
-    assert result["mission"]["verdict"] == "ok" and result["found"]
 
 
 CASCADE = {  # the airframe's position loops as a PD: wn = sqrt(kp), zeta = kd / (2 sqrt(kp))
@@ -336,14 +311,17 @@ def test_a_slower_airframe_is_tuned_and_flies_under_tolerance(tmp_path):
     recommends smaller gains; flown with them the overshoot is under the tolerance."""
     soft = tmp_path / "soft.toml"
     # ten vehicles, not the paper's twenty: the same airframe and law, half the flying and
-    # fitting (the paper's twenty are tuned above)
+    # fitting (the paper's twenty are tuned in tests/test_fast_mission.py)
     text = MISSION.read_text().replace("count = 20 ", "count = 10 ", 1)
     assert "count = 10 " in text
+    # landing at 1.5 m/s (default 0.5): 13 s less to simulate per flight, and the triangle
+    # is what is tuned
+    text = text.replace("[sitl]\n", "[sitl]\nparams = { LAND_SPEED = 150 }\n", 1)
     soft.write_text(_with(text, airframe="f450-soft"))
     first = _fly(soft, tmp_path / "first")
     tolerance = 0.5
     assert _triangle(first)["max_overshoot_m"] > tolerance
-    code, out, err, result = _tune_quietly(tmp_path / "first", soft)
+    code, out, err, result = tune_quietly(tmp_path / "first", soft)
     assert code == 0, err
     assert result["found"] and not result["keep_mission_gains"], out
     rec = result["recommended"]
