@@ -13,6 +13,12 @@ import os
 # signed ground station then sent unsigned frames, refused by the vehicle: two suite runs
 # failed so, the order of imports deciding). Every test speaks MAVLink 2 from the start.
 os.environ.setdefault("MAVLINK20", "1")
+# One BLAS thread in every test process and the simulators and ground stations they start
+# (the environment is inherited; OpenBLAS reads it once, when numpy is first imported):
+# every matrix here is small, and a second thread only spins on the other core. `swarmgcs
+# tune` of the paper's flight took 44.7 s of CPU for 22.7 s of wall time with OpenBLAS's
+# default threads, 22.6 s for 22.6 s with one (tests/test_tune.py::tune_quietly, alone).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from hypothesis import settings  # after MAVLINK20, before any pymavlink import
 
