@@ -80,7 +80,8 @@ class Sitl:
         self.argv = [
             sys.executable, "-m", "sitl", "--count", str(count), "--base-port", str(base_port),
             "--home", ",".join(str(x) for x in HOME), "--layout", "grid", "--spread", "12",
-            "--param", "LAND_SPEED=150",  # land at 1.5 m/s (default 0.5): not what this tests
+            # land at 1.5 m/s (ArduPilot's default 0.5, PX4's 0.7): not what these test
+            "--param", "MPC_LAND_SPEED=1.5" if "px4" in extra else "LAND_SPEED=150",
             *extra,
         ]
         self.proc: subprocess.Popen[str] | None = None

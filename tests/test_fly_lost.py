@@ -14,6 +14,7 @@ others passed 1.75 m from where vehicle 5 really was, against the plan's 3 m; wi
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import io
 import math
 from pathlib import Path
@@ -42,6 +43,8 @@ async def fly_losing_one(row: int = LOST_ROW, after_s: float = SILENT_AFTER_S,
     square; ``keep_out=False`` turns the keep-outs off (bench/lost_keepout.py's control).
     Returns (summary, what the runner said, truth, the simulator)."""
     m = mission_mod.load(ROOT / "missions" / "square_triangle.toml")
+    # landing at 1.5 m/s (LAND_SPEED 150, default 50): 13 s less of the descent to simulate
+    m = dataclasses.replace(m, sitl=dataclasses.replace(m.sitl, params={"LAND_SPEED": 150.0}))
     sim = InProcessSitl.for_mission(m)
     rates = {"GLOBAL_POSITION_INT": 2.0 / m.law.T, "SYS_STATUS": 1.0, "GPS_RAW_INT": 1.0,
              "EXTENDED_SYS_STATE": 2.0}  # fmt: skip
