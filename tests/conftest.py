@@ -15,9 +15,10 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 # One BLAS thread in every test process and the simulators and ground stations they start
 # (the environment is inherited; OpenBLAS reads it once, when numpy is first imported):
-# every matrix here is small, and a second thread only spins on the other core. `swarmgcs
-# tune` of the paper's flight took 44.7 s of CPU for 22.7 s of wall time with OpenBLAS's
-# default threads, 22.6 s for 22.6 s with one (tests/test_tune.py::tune_quietly, alone).
+# every matrix here is small, and a second thread mostly spins on the core the other
+# worker's flights need. `swarmgcs tune` of the paper's flight took 52.5 s of CPU in 27.1 s
+# of wall time with OpenBLAS's own threads, 31.6 s in 31.7 s with one
+# (`python3 bench/suite_costs.py tune`, this machine, alone).
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 from hypothesis import settings  # after MAVLINK20, before any pymavlink import
