@@ -202,40 +202,15 @@ def test_a_bad_mission_file(tmp_path, capsys):
 # ---- a flight of the bundled SITL -----------------------------------------------------
 def _fly(mission_path: Path, log_dir: Path) -> dict:
     """Fly a mission on the bundled SITL in this process, in virtual time, with a flight log
-    (tests/inprocess.py, tests/virtualtime.py); returns the summary."""
+    (tests/test_fast_mission.py's fly_in_memory); returns the summary."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from inprocess import InProcessSitl, flying
+    from test_fast_mission import fly_in_memory
     from virtualtime import run_virtual
 
     from swarmgcs import mission as mission_mod
-    from swarmgcs.link.gcs import GroundStation
-    from swarmgcs.runner import Runner
 
     m = mission_mod.load(mission_path)
-
-    async def fly():
-        sim = InProcessSitl.for_mission(m)
-        rates = {
-            "GLOBAL_POSITION_INT": 2.0 / m.law.T,
-            "SYS_STATUS": 1.0,
-            "GPS_RAW_INT": 1.0,
-            "EXTENDED_SYS_STATE": 2.0,
-        }
-        async with GroundStation(origin=m.sitl.home, stream_rates=rates) as gcs, flying(sim, gcs):
-            ids = await gcs.wait_ready(count=m.sitl.count, timeout=30.0, min_fix=3)
-            log = FlightLog(
-                log_dir,
-                ids,
-                origin=m.sitl.home,
-                mission_name=m.name,
-                stage_names=[s.name for s in m.stages],
-                stage_kinds=[s.kind for s in m.stages],
-            )
-            summary = await Runner(m, gcs, ids, out=io.StringIO(), log=log).run()
-            log.close(summary)
-            return summary
-
-    return run_virtual(fly(), timeout=900.0)
+    return run_virtual(fly_in_memory(m, log_dir), timeout=900.0)[0]
 
 
 def tune_quietly(log_dir: Path, mission_path: Path):
