@@ -89,6 +89,18 @@ def _positive(text: str) -> float:
     return v
 
 
+def _param_spec(text: str) -> tuple[str, float]:
+    """--param NAME=VALUE: (NAME, VALUE), VALUE a finite number."""
+    name, eq, value = text.partition("=")
+    try:
+        v = float(value) if eq and name else math.nan
+    except ValueError:
+        v = math.nan
+    if not math.isfinite(v):
+        raise argparse.ArgumentTypeError(f"'{text}': expected NAME=VALUE with a finite number")
+    return name, v
+
+
 def _non_negative(text: str) -> float:
     try:
         v = float(text)
@@ -454,6 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--param",
         action="append",
+        type=_param_spec,
         default=[],
         metavar="NAME=VALUE",
         help="a parameter default of every vehicle that has it, set at boot before the "
@@ -627,7 +640,7 @@ def build(args: argparse.Namespace) -> Sim:
     world = World(frame, positions, north, rng=rng, gps=GpsNoise() if args.gps_noise else None)
     ltp = LocalTangentPlane(*args.home)
     fleet = Fleet(world, ltp, sysids, unix_epoch_s=time.time(), autopilots=autopilots)
-    apply_param_defaults(fleet, args.param)
+    apply_param_defaults(fleet, dict(args.param))
     if store is not None:
         _restore(fleet, store, saved)
     for i, key in enumerate(keys):
@@ -795,25 +808,18 @@ def boot_sysids(
     return out
 
 
-def apply_param_defaults(fleet: Fleet, specs: list[str]) -> None:
-    """--param NAME=VALUE on every vehicle that has NAME (PARAM_SET's rules: integers
-    rounded, the range checked); UsageError for a malformed spec, a name no vehicle has,
-    or a value a vehicle refuses."""
-    for spec in specs:
-        name, eq, text = spec.partition("=")
-        try:
-            value = float(text) if eq and name else math.nan
-        except ValueError:
-            value = math.nan
-        if not math.isfinite(value):
-            raise UsageError(f"--param {spec}: expected NAME=VALUE with a finite number")
+def apply_param_defaults(fleet: Fleet, params: dict[str, float]) -> None:
+    """Parameter defaults (--param NAME=VALUE) on every vehicle that has NAME, by
+    PARAM_SET's rules (integers rounded, the range checked); UsageError for a name no
+    vehicle has, or a value a vehicle refuses."""
+    for name, value in params.items():
         known = [i for i in range(fleet.n) if fleet.has_param(i, name)]
         if not known:
-            raise UsageError(f"--param {spec}: no vehicle has a parameter {name}")
+            raise UsageError(f"--param {name}={value:g}: no vehicle has a parameter {name}")
         for i in known:
             if not fleet.set_param(i, name, value):
                 raise UsageError(
-                    f"--param {spec}: vehicle {i + 1} refuses {value:g} (out of range)"
+                    f"--param {name}={value:g}: vehicle {i + 1} refuses {value:g} (out of range)"
                 )
 
 

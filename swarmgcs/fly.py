@@ -155,9 +155,8 @@ class EmbeddedSitl:
             s.airframe,
             *s.link.argv(),
             *s.autopilot_argv(),
+            *s.param_argv(),
         ]
-        for name, value in s.params.items():
-            self.argv += ["--param", f"{name}={value:g}"]
         for g in s.glitch:
             self.argv += ["--gps-glitch", g.spec()]
         if s.gps_wander > 0:

@@ -302,6 +302,15 @@ class Sitl:
                 out[v - 1] = name
         return out
 
+    def param_argv(self) -> list[str]:
+        """The `python -m sitl --param` options for ``params``, each value exact (a whole
+        number without its ``.0``)."""
+        out = []
+        for name, value in self.params.items():
+            text = str(int(value)) if value.is_integer() else repr(value)
+            out += ["--param", f"{name}={text}"]
+        return out
+
     def autopilot_argv(self) -> list[str]:
         """The `python -m sitl` options for the personalities (none: all ArduPilot)."""
         out = [] if self.autopilot == "ardupilot" else ["--autopilot", self.autopilot]

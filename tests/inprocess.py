@@ -117,7 +117,7 @@ class InProcessSitl:
         north = np.full(count, np.pi / 2.0)
         world = World(frame, positions, north, rng=rng)
         fleet = Fleet(world, LocalTangentPlane(*home), system_ids(count), unix_epoch_s=time.time())
-        apply_param_defaults(fleet, [f"{k}={v:g}" for k, v in (params or {}).items()])
+        apply_param_defaults(fleet, params or {})
         link = MemoryLink(fleet)
         server = Server(fleet, link, tick_s=TICK_S)
         return cls(world, fleet, server, link)

@@ -517,7 +517,7 @@ def test_param_defaults_reach_every_vehicle_as_param_set_would():
 
     sim = InProcessSitl.build(3, home=(47.0, 8.0, 400.0), params={"LAND_SPEED": 150})
     assert list(sim.fleet.states.params["LAND_SPEED"]) == [150.0, 150.0, 150.0]
-    apply_param_defaults(sim.fleet, ["LAND_SPEED=120.4"])  # an integer: rounded
+    apply_param_defaults(sim.fleet, {"LAND_SPEED": 120.4})  # an integer: rounded
     assert list(sim.fleet.states.params["LAND_SPEED"]) == [120.0, 120.0, 120.0]
     with pytest.raises(UsageError, match="MPC_LAND_SPEED"):
-        apply_param_defaults(sim.fleet, ["MPC_LAND_SPEED=1.2"])  # no PX4 vehicle here
+        apply_param_defaults(sim.fleet, {"MPC_LAND_SPEED": 1.2})  # no PX4 vehicle here
